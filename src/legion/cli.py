@@ -16,6 +16,7 @@ from legion.errors import LegionError
 #: Modules that register sub-commands, in the order they appear in ``legion --help``.
 COMMAND_MODULES = [
     "legion.tasks.cli",
+    "legion.language.cli",
 ]
 
 
@@ -44,6 +45,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("legion: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # e.g. `legion tasks | head`
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":
