@@ -1,0 +1,74 @@
+"""Metrics of lifelong learning: pure functions over NumPy arrays (no torch).
+
+- :mod:`~legion.metrics.lifelong`: the success matrix, average success ``P(t)`` (eq. (1)),
+  forgetting (eq. (2)) and forward transfer as Table 1 reports it (eq. (3) as printed is
+  :func:`forward_transfer_printed`);
+- :mod:`~legion.metrics.fewshot`: few-shot improvement between loops (eq. (4));
+- :mod:`~legion.metrics.continual_world`: Continual World's performance, forgetting and
+  normalised forward transfer;
+- :mod:`~legion.metrics.data_ratio`: each task's share of the training batches (Fig. 4b);
+- :mod:`~legion.metrics.aggregate`: mean, std and bootstrap interval over seeds;
+- :mod:`~legion.metrics.io`: the CSV layouts read by ``legion metrics``.
+
+See ``docs/metrics.md`` for the definitions and how they were checked against the paper.
+"""
+
+from legion.metrics.aggregate import SeedSummary, aggregate_seeds
+from legion.metrics.continual_world import (
+    cw_forgetting,
+    cw_forward_transfer,
+    cw_forward_transfer_from_auc,
+    cw_performance,
+    success_auc,
+)
+from legion.metrics.data_ratio import data_ratio
+from legion.metrics.fewshot import (
+    fewshot_improvement,
+    fewshot_improvement_matrix,
+    success_integral,
+)
+from legion.metrics.io import LoopCurves, read_curves, read_success_matrix, write_success_matrix
+from legion.metrics.lifelong import (
+    LifelongMetrics,
+    SuccessMatrix,
+    average_success,
+    forgetting,
+    forward_transfer,
+    forward_transfer_printed,
+    lifelong_metrics,
+    mean_forgetting,
+    mean_forward_transfer,
+    mean_forward_transfer_printed,
+    success_matrix_from_evaluations,
+    zero_shot_success,
+)
+
+__all__ = [
+    "LifelongMetrics",
+    "LoopCurves",
+    "SeedSummary",
+    "SuccessMatrix",
+    "aggregate_seeds",
+    "average_success",
+    "cw_forgetting",
+    "cw_forward_transfer",
+    "cw_forward_transfer_from_auc",
+    "cw_performance",
+    "data_ratio",
+    "fewshot_improvement",
+    "fewshot_improvement_matrix",
+    "forgetting",
+    "forward_transfer",
+    "forward_transfer_printed",
+    "lifelong_metrics",
+    "mean_forgetting",
+    "mean_forward_transfer",
+    "mean_forward_transfer_printed",
+    "read_curves",
+    "read_success_matrix",
+    "success_auc",
+    "success_integral",
+    "success_matrix_from_evaluations",
+    "write_success_matrix",
+    "zero_shot_success",
+]

@@ -1,0 +1,56 @@
+"""Share of each task in the training batches over a stream (the paper's Fig. 4b)."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from legion.errors import LegionError
+from legion.metrics._validate import FloatArray, as_float_array, check_finite, check_steps
+
+__all__ = ["data_ratio"]
+
+
+def data_ratio(
+    counts: ArrayLike,
+    steps: ArrayLike | None = None,
+    smoothing_steps: float | None = None,
+) -> FloatArray:
+    """Per-task share of the sampled data, one row per record, each row summing to 1.
+
+    ``counts`` has shape ``(n_records, n_tasks)``: for each record (a sampled batch, or a
+    logging interval) how many transitions of each task were drawn; shares work too.
+    With ``smoothing_steps`` the counts of all records in the trailing window
+    ``(step − smoothing_steps, step]`` are pooled before normalising (``steps``, shape
+    ``(n_records,)``, strictly increasing, is then required). A record or window with no
+    data at all raises, since its shares are undefined.
+    """
+    values = as_float_array(counts, "counts")
+    if values.ndim != 2:
+        raise LegionError(f"counts: expected shape (n_records, n_tasks), got {values.shape}")
+    check_finite(values, "counts")
+    if np.any(values < 0):
+        index = tuple(int(i) for i in np.argwhere(values < 0)[0])
+        raise LegionError(f"counts: negative count {values[index]:g} at index {index}")
+    step_array = None
+    if steps is not None:
+        step_array = check_steps(steps)
+        if step_array.size != values.shape[0]:
+            raise LegionError(f"steps: {step_array.size} step(s) for {values.shape[0]} record(s)")
+    if smoothing_steps is None:
+        pooled = values
+    else:
+        if step_array is None:
+            raise LegionError("smoothing_steps needs the steps of the records")
+        width = float(smoothing_steps)
+        if not np.isfinite(width) or width <= 0:
+            raise LegionError(f"smoothing_steps must be a positive number, got {smoothing_steps!r}")
+        cumulative = np.concatenate([np.zeros((1, values.shape[1])), np.cumsum(values, axis=0)])
+        first = np.searchsorted(step_array, step_array - width, side="right")
+        last = np.arange(1, values.shape[0] + 1)
+        pooled = np.maximum(cumulative[last] - cumulative[first], 0.0)
+    totals = pooled.sum(axis=1, keepdims=True)
+    if np.any(totals <= 0):
+        record = int(np.argmax(totals[:, 0] <= 0))
+        raise LegionError(f"counts: record {record} has no data, its shares are undefined")
+    return pooled / totals
