@@ -1,0 +1,103 @@
+"""Environment throughput: raw Meta-World vs LEGION's wrapper vs the vectorised evaluator.
+
+Prints a table (median over --repeats runs) and the command that reproduces it.
+
+    python benchmarks/env_throughput.py [--steps 3000] [--repeats 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import sys
+import time
+import warnings
+
+import numpy as np
+
+from legion.tasks import Evaluator, TaskEnv, paper_tasks
+
+
+def raw_steps_per_s(env: TaskEnv, actions: np.ndarray) -> float:
+    """Meta-World's own ``env.step``, resetting at its 150-step limit."""
+    mw = env.mw
+    mw.reset()
+    t0 = time.perf_counter()
+    n = 0
+    for a in actions:
+        _, _, _, trunc, _ = mw.step(a)
+        n += 1
+        if trunc:
+            mw.reset()
+    return n / (time.perf_counter() - t0)
+
+
+def wrapper_steps_per_s(env: TaskEnv, actions: np.ndarray) -> float:
+    env.reset()
+    t0 = time.perf_counter()
+    n = 0
+    for a in actions:
+        _, _, _, trunc, _ = env.step(a)
+        n += 1
+        if trunc:
+            env.reset()
+    return n / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=3000, help="steps per task and measurement")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--episodes", type=int, default=10, help="evaluator episodes per task")
+    args = ap.parse_args()
+    warnings.simplefilter("ignore")
+    tasks = paper_tasks()
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (args.steps, 4))
+
+    print(f"{'task':<22}{'raw steps/s':>14}{'wrapper steps/s':>18}{'overhead':>10}")
+    raw_all, wrap_all = [], []
+    for task in tasks:
+        env = TaskEnv(task, obs_layout="paper12", seed=0)
+        raws, wraps = [], []
+        for _ in range(args.repeats):  # interleave so drifts hit both alike
+            raws.append(raw_steps_per_s(env, actions))
+            wraps.append(wrapper_steps_per_s(env, actions))
+        r, w = statistics.median(raws), statistics.median(wraps)
+        raw_all.append(r)
+        wrap_all.append(w)
+        print(f"{task:<22}{r:>14,.0f}{w:>18,.0f}{(r / w - 1) * 100:>9.1f}%")
+    # time-weighted overall: total steps over total seconds
+    r_tot = len(tasks) / sum(1 / r for r in raw_all)
+    w_tot = len(tasks) / sum(1 / w for w in wrap_all)
+    print(
+        f"{'all ten (harmonic)':<22}{r_tot:>14,.0f}{w_tot:>18,.0f}"
+        f"{(r_tot / w_tot - 1) * 100:>9.1f}%"
+    )
+
+    t0 = time.perf_counter()
+    ev = Evaluator(tasks, episodes=args.episodes, seed=0)
+    build = time.perf_counter() - t0
+    policy_rng = np.random.default_rng(1)
+
+    def random_policy(obs, task_index):
+        return policy_rng.uniform(-1, 1, (len(obs), 4)).astype(np.float32)
+
+    rounds = [ev.run(random_policy) for _ in range(args.repeats)]
+    secs = statistics.median(r.seconds for r in rounds)
+    n_eps = len(tasks) * args.episodes
+    steps = rounds[0].env_steps
+    print()
+    print(f"vectorised evaluator, {len(tasks)} tasks x {args.episodes} episodes, random policy")
+    print(f"  {n_eps / secs:,.1f} episodes/s, {steps / secs:,.0f} env steps/s, {secs:.2f} s/round")
+    print(f"  (building the {n_eps} environments once: {build:.1f} s)")
+    print()
+    print(
+        f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}"
+    )
+    print("reproduce: python " + " ".join(sys.argv))
+
+
+if __name__ == "__main__":
+    main()
