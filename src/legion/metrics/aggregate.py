@@ -31,7 +31,7 @@ class SeedSummary:
     std: FloatArray | float
     ci_low: FloatArray | float
     ci_high: FloatArray | float
-    n_seeds: FloatArray | float
+    n_seeds: np.ndarray | int
     confidence: float
 
     def scaled(self, factor: float) -> SeedSummary:
@@ -61,7 +61,7 @@ class SeedSummary:
             "std": convert(self.std),
             "ci_low": convert(self.ci_low),
             "ci_high": convert(self.ci_high),
-            "n_seeds": convert(self.n_seeds),
+            "n_seeds": np.asarray(self.n_seeds).tolist(),
             "confidence": self.confidence,
         }
 
@@ -113,7 +113,7 @@ def aggregate_seeds(
         std=shaped(std),
         ci_low=shaped(low),
         ci_high=shaped(high),
-        n_seeds=shaped(count),
+        n_seeds=int(count[0]) if shape == () else count.reshape(shape),
         confidence=float(confidence),
     )
 
