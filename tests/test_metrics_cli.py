@@ -179,3 +179,19 @@ def test_importing_metrics_does_not_import_torch():
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=60
     )
     assert result.returncode == 0, result.stderr
+
+
+def test_cli_module_loads_without_numpy():
+    # Keeps `legion --help` fast: the metrics command imports NumPy only when it runs.
+    code = (
+        "import sys\n"
+        "import legion.metrics.cli\n"
+        "assert 'numpy' not in sys.modules\n"
+        "import legion.metrics\n"
+        "assert sorted(legion.metrics.__all__) == sorted(legion.metrics._EXPORTS)\n"
+        "assert all(hasattr(legion.metrics, name) for name in legion.metrics.__all__)\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60
+    )
+    assert result.returncode == 0, result.stderr

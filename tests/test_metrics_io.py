@@ -82,6 +82,13 @@ def test_matrix_bad_cells(tmp_path, replace, by, expected):
     assert expected in str(err.value)
 
 
+def test_matrix_trailing_commas_and_other_separators(tmp_path):
+    trailing = GOOD_MATRIX.replace("\n", ",\n")
+    assert read_success_matrix(write(tmp_path, trailing)).tasks == ("reach", "push", "pick-place")
+    with pytest.raises(LegionError, match="semicolons or tabs"):
+        read_success_matrix(write(tmp_path, GOOD_MATRIX.replace(",", ";")))
+
+
 def test_matrix_missing_and_empty_files(tmp_path):
     with pytest.raises(LegionError, match="no such file"):
         read_success_matrix(tmp_path / "missing.csv")

@@ -11,37 +11,87 @@
 - :mod:`~legion.metrics.io`: the CSV layouts read by ``legion metrics``.
 
 See ``docs/metrics.md`` for the definitions and how they were checked against the paper.
+
+Names are imported on first use, so that ``import legion.metrics.cli`` (and with it
+``legion --help``) does not load NumPy.
 """
 
-from legion.metrics.aggregate import SeedSummary, aggregate_seeds
-from legion.metrics.continual_world import (
-    cw_forgetting,
-    cw_forward_transfer,
-    cw_forward_transfer_from_auc,
-    cw_performance,
-    success_auc,
-)
-from legion.metrics.data_ratio import data_ratio
-from legion.metrics.fewshot import (
-    fewshot_improvement,
-    fewshot_improvement_matrix,
-    success_integral,
-)
-from legion.metrics.io import LoopCurves, read_curves, read_success_matrix, write_success_matrix
-from legion.metrics.lifelong import (
-    LifelongMetrics,
-    SuccessMatrix,
-    average_success,
-    forgetting,
-    forward_transfer,
-    forward_transfer_printed,
-    lifelong_metrics,
-    mean_forgetting,
-    mean_forward_transfer,
-    mean_forward_transfer_printed,
-    success_matrix_from_evaluations,
-    zero_shot_success,
-)
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from legion.metrics.aggregate import (
+        SeedSummary,
+        aggregate_seeds,
+    )
+    from legion.metrics.continual_world import (
+        cw_forgetting,
+        cw_forward_transfer,
+        cw_forward_transfer_from_auc,
+        cw_performance,
+        success_auc,
+    )
+    from legion.metrics.data_ratio import (
+        data_ratio,
+    )
+    from legion.metrics.fewshot import (
+        fewshot_improvement,
+        fewshot_improvement_matrix,
+        success_integral,
+    )
+    from legion.metrics.io import (
+        LoopCurves,
+        read_curves,
+        read_success_matrix,
+        write_success_matrix,
+    )
+    from legion.metrics.lifelong import (
+        LifelongMetrics,
+        SuccessMatrix,
+        average_success,
+        forgetting,
+        forward_transfer,
+        forward_transfer_printed,
+        lifelong_metrics,
+        mean_forgetting,
+        mean_forward_transfer,
+        mean_forward_transfer_printed,
+        success_matrix_from_evaluations,
+        zero_shot_success,
+    )
+
+#: Public name -> submodule that defines it.
+_EXPORTS = {
+    "SeedSummary": "aggregate",
+    "aggregate_seeds": "aggregate",
+    "cw_forgetting": "continual_world",
+    "cw_forward_transfer": "continual_world",
+    "cw_forward_transfer_from_auc": "continual_world",
+    "cw_performance": "continual_world",
+    "success_auc": "continual_world",
+    "data_ratio": "data_ratio",
+    "fewshot_improvement": "fewshot",
+    "fewshot_improvement_matrix": "fewshot",
+    "success_integral": "fewshot",
+    "LoopCurves": "io",
+    "read_curves": "io",
+    "read_success_matrix": "io",
+    "write_success_matrix": "io",
+    "LifelongMetrics": "lifelong",
+    "SuccessMatrix": "lifelong",
+    "average_success": "lifelong",
+    "forgetting": "lifelong",
+    "forward_transfer": "lifelong",
+    "forward_transfer_printed": "lifelong",
+    "lifelong_metrics": "lifelong",
+    "mean_forgetting": "lifelong",
+    "mean_forward_transfer": "lifelong",
+    "mean_forward_transfer_printed": "lifelong",
+    "success_matrix_from_evaluations": "lifelong",
+    "zero_shot_success": "lifelong",
+}
 
 __all__ = [
     "LifelongMetrics",
@@ -72,3 +122,16 @@ __all__ = [
     "write_success_matrix",
     "zero_shot_success",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'legion.metrics' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"legion.metrics.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -68,6 +68,19 @@ def _rows(path: Path) -> Iterator[tuple[int, list[str]]]:
             raise LegionError(f"{path}: line {reader.line_num}: {err}") from None
 
 
+def _header(path: Path, line: int, cells: list[str]) -> list[str]:
+    """Header cells without trailing empty ones; a hint when the file is not comma-separated."""
+    cells = list(cells)
+    while cells and not cells[-1]:
+        cells.pop()
+    if len(cells) == 1 and any(mark in cells[0] for mark in ";\t"):
+        raise LegionError(
+            f"{path}: line {line}: expected comma-separated values, the header looks "
+            "separated by semicolons or tabs"
+        )
+    return cells
+
+
 def _number(text: str, where: str, low: float | None = None, high: float | None = None) -> float:
     try:
         value = float(text)
@@ -96,6 +109,7 @@ def read_success_matrix(path: str | Path) -> SuccessMatrix:
     if not rows:
         raise LegionError(f"{path}: empty file, expected a header row and one row per task")
     header_line, header = rows[0]
+    header = _header(path, header_line, header)
     columns = header[1:]
     if not columns:
         raise LegionError(
@@ -167,6 +181,7 @@ def read_curves(path: str | Path) -> LoopCurves:
     if not rows:
         raise LegionError(f"{path}: empty file, expected a header: step, loop1, loop2, …")
     header_line, header = rows[0]
+    header = _header(path, header_line, header)
     step_column: int | None = None
     loops: list[tuple[int, int, str]] = []
     for index, name in enumerate(header):
