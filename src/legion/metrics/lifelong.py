@@ -138,7 +138,7 @@ def _matrix_values(success: SuccessMatrix | ArrayLike) -> FloatArray:
     return values
 
 
-def average_success(success: SuccessMatrix | ArrayLike, task_axis: int = -2) -> FloatArray:
+def average_success(success: SuccessMatrix | ArrayLike, task_axis: int = -2) -> FloatArray | float:
     """Average success over tasks, ``P(t) = (1/N) Σ_i P_i(t)``: eq. (1).
 
     For a success matrix (the default ``task_axis=-2``, rows are tasks) this is the
@@ -155,7 +155,7 @@ def average_success(success: SuccessMatrix | ArrayLike, task_axis: int = -2) -> 
         check_range(values, "success")
     if values.shape[task_axis] == 0:
         raise LegionError("success: no tasks to average over")
-    return np.asarray(values.mean(axis=task_axis), dtype=float)
+    return scalar_or_array(values.mean(axis=task_axis))
 
 
 def forgetting(success: SuccessMatrix | ArrayLike) -> FloatArray:
@@ -285,7 +285,7 @@ def success_matrix_from_evaluations(
     return np.stack(columns, axis=-1)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class LifelongMetrics:
     """Everything Table 1 reports for one success matrix.
 
@@ -324,7 +324,7 @@ def lifelong_metrics(matrix: SuccessMatrix) -> LifelongMetrics:
     return LifelongMetrics(
         tasks=matrix.tasks,
         success=np.array(matrix.values),
-        average_success=average_success(matrix),
+        average_success=np.asarray(average_success(matrix), dtype=float),
         forgetting=forgetting(matrix),
         forward_transfer=forward_transfer(matrix),
         mean_forgetting=float(scalar_or_array(mean_forgetting(matrix))),
