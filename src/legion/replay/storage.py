@@ -1,0 +1,888 @@
+"""Preallocated transition storage shared by every replay policy.
+
+:class:`ReplayBuffer` owns the arrays, the task index, the random generator and the
+data-ratio recorder; a policy (``policies.py``) decides only *where* a new transition goes
+(and what it evicts) and *how many* transitions of each task a batch takes.
+
+Storage per transition (``obs_dim`` d, ``action_dim`` a): obs and next_obs ``8·d`` bytes,
+action ``4·a``, reward 4, terminal 1, task id 4 (int32), task index 8 (two int32), i.e.
+``8·d + 4·a + 17`` bytes; 129 B for the paper's 12-d observation and 4-d action, so a
+10M-transition buffer takes 1.29 GB once filled. Arrays are allocated with ``np.empty``:
+pages the buffer has not written yet cost no memory.
+"""
+
+from __future__ import annotations
+
+import bisect
+import json
+import os
+import zipfile
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
+
+from legion.errors import LegionError
+from legion.replay.index import TaskIndex
+from legion.replay.ratio import DataRatio, RatioRecorder
+
+if TYPE_CHECKING:  # pragma: no cover
+    import torch
+
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "MAX_TASK_ID",
+    "AppendOnly",
+    "Batch",
+    "Placement",
+    "ReplayBuffer",
+    "Ring",
+    "ReservoirR",
+    "TorchBatch",
+    "bytes_per_transition",
+    "read_state",
+]
+
+FORMAT = "legion.replay"
+FORMAT_VERSION = 1
+MAX_TASK_ID = 2**31 - 2
+"""Largest task id a buffer accepts (ids are stored as int32, ``-1`` marks an empty slot)."""
+
+_META_KEY = "__meta__"
+
+
+def bytes_per_transition(obs_dim: int, action_dim: int = 4) -> int:
+    """Bytes one stored transition takes, the task index included (see module docstring)."""
+    return 2 * 4 * obs_dim + 4 * action_dim + 4 + 1 + 4 + 8
+
+
+@dataclass
+class Batch:
+    """A batch of transitions as NumPy arrays (row ``i`` of every field is one transition).
+
+    Attributes:
+        obs: observations, float32, shape (n, obs_dim).
+        action: actions, float32, shape (n, action_dim).
+        reward: rewards, float32, shape (n,).
+        next_obs: next observations, float32, shape (n, obs_dim).
+        terminal: true terminations (not time-limit truncations), bool, shape (n,).
+        task: task id of each transition, int32, shape (n,).
+    """
+
+    obs: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    next_obs: np.ndarray
+    terminal: np.ndarray
+    task: np.ndarray
+
+    @classmethod
+    def allocate(cls, n: int, obs_dim: int, action_dim: int = 4) -> Batch:
+        """Empty arrays for ``sample(..., out=batch)`` (to sample without allocating)."""
+        return cls(
+            obs=np.empty((n, obs_dim), np.float32),
+            action=np.empty((n, action_dim), np.float32),
+            reward=np.empty(n, np.float32),
+            next_obs=np.empty((n, obs_dim), np.float32),
+            terminal=np.empty(n, np.bool_),
+            task=np.empty(n, np.int32),
+        )
+
+    def __len__(self) -> int:
+        return int(self.reward.shape[0])
+
+    def to_torch(self, device: str | torch.device | None = None, non_blocking: bool = False):
+        """The same batch as torch tensors (a :class:`TorchBatch`).
+
+        On the CPU the tensors share memory with the arrays (``torch.from_numpy``, no copy);
+        with another ``device`` each field is copied once. Dtypes are kept (``task`` stays
+        int32, ``terminal`` bool).
+        """
+        import torch
+
+        values = {}
+        for f in fields(self):
+            t = torch.from_numpy(getattr(self, f.name))
+            if device is not None and torch.device(device) != t.device:
+                t = t.to(device, non_blocking=non_blocking)
+            values[f.name] = t
+        return TorchBatch(**values)
+
+
+@dataclass
+class TorchBatch:
+    """:class:`Batch` with torch tensors (same fields, shapes and dtypes)."""
+
+    obs: torch.Tensor
+    action: torch.Tensor
+    reward: torch.Tensor
+    next_obs: torch.Tensor
+    terminal: torch.Tensor
+    task: torch.Tensor
+
+
+def _int(value: Any, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise LegionError(f"{name} must be an integer, got {value!r}")
+    return int(value)
+
+
+def _positive(value: Any, name: str) -> int:
+    v = _int(value, name)
+    if v < 1:
+        raise LegionError(f"{name} must be >= 1, got {v}")
+    return v
+
+
+class Placement:
+    """Where the next transitions are written (and therefore what they overwrite)."""
+
+    name: ClassVar[str] = ""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+
+    def claim_one(self, rng: np.random.Generator) -> int:
+        """Slot for one new transition, or -1 to drop it."""
+        raise NotImplementedError
+
+    def claim_many(self, m: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray | None]:
+        """Distinct slots for ``m`` new transitions, and which rows take them (``None``:
+        all rows, in order); equal to ``m`` calls of :meth:`claim_one`."""
+        raise NotImplementedError
+
+    def clear(self) -> None:
+        """Forget every write (the buffer is emptied)."""
+
+    def state(self) -> dict[str, Any]:
+        return {}
+
+    def load(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state`."""
+
+
+class AppendOnly(Placement):
+    """Slots 0, 1, 2, ... in order; a full buffer raises instead of dropping data."""
+
+    name = "append"
+
+    def __init__(self, capacity: int) -> None:
+        super().__init__(capacity)
+        self.next = 0
+
+    def _full(self, m: int) -> LegionError:
+        return LegionError(
+            f"perfect-memory replay buffer is full ({self.capacity} transitions, "
+            f"{m} more offered): it never drops data, so give it a capacity of at least "
+            f"the total number of training steps"
+        )
+
+    def claim_one(self, rng: np.random.Generator) -> int:
+        slot = self.next
+        if slot >= self.capacity:
+            raise self._full(1)
+        self.next = slot + 1
+        return slot
+
+    def claim_many(self, m: int, rng: np.random.Generator) -> tuple[np.ndarray, None]:
+        if self.next + m > self.capacity:
+            raise self._full(m)
+        slots = np.arange(self.next, self.next + m)
+        self.next += m
+        return slots, None
+
+    def clear(self) -> None:
+        self.next = 0
+
+    def state(self) -> dict[str, Any]:
+        return {"next": self.next}
+
+    def load(self, state: dict[str, Any]) -> None:
+        self.next = int(state["next"])
+
+
+class Ring(Placement):
+    """A ring: each new transition overwrites the oldest slot once the buffer is full."""
+
+    name = "ring"
+
+    def __init__(self, capacity: int) -> None:
+        super().__init__(capacity)
+        self.head = 0
+
+    def claim_one(self, rng: np.random.Generator) -> int:
+        slot = self.head
+        self.head = slot + 1 if slot + 1 < self.capacity else 0
+        return slot
+
+    def claim_many(self, m: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray | None]:
+        n = self.capacity
+        rows = None if m <= n else np.arange(m - n, m)
+        offsets = np.arange(m) if rows is None else rows
+        slots = (self.head + offsets) % n
+        self.head = (self.head + m) % n
+        return slots, rows
+
+    def clear(self) -> None:
+        self.head = 0
+
+    def state(self) -> dict[str, Any]:
+        return {"head": self.head}
+
+    def load(self, state: dict[str, Any]) -> None:
+        self.head = int(state["head"])
+
+
+class ReservoirR(Placement):
+    """Reservoir sampling, Vitter's algorithm R: after ``t`` offered transitions every one
+    of them is stored with probability ``min(1, capacity / t)``, independently of when it
+    came. The ``t``-th transition (0-based) goes to slot ``t`` while ``t < capacity``;
+    afterwards it replaces slot ``j ~ U{0..t}`` if ``j < capacity`` and is dropped
+    otherwise."""
+
+    name = "reservoir"
+
+    def __init__(self, capacity: int) -> None:
+        super().__init__(capacity)
+        self.seen = 0
+
+    def claim_one(self, rng: np.random.Generator) -> int:
+        t = self.seen
+        self.seen = t + 1
+        if t < self.capacity:
+            return t
+        j = int(rng.integers(0, t + 1))
+        return j if j < self.capacity else -1
+
+    def claim_many(self, m: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray | None]:
+        t = self.seen + np.arange(m, dtype=np.int64)
+        self.seen += m
+        slots = t.copy()
+        late = t >= self.capacity
+        if late.any():
+            # Same random stream as m calls of claim_one (one draw per late transition).
+            j = rng.integers(0, t[late] + 1)
+            slots[late] = np.where(j < self.capacity, j, -1)
+        rows = np.flatnonzero(slots >= 0)
+        kept = slots[rows]
+        # A slot replaced twice in one batch keeps its last transition.
+        _, first_from_end = np.unique(kept[::-1], return_index=True)
+        rows = rows[np.sort(kept.shape[0] - 1 - first_from_end)]
+        return slots[rows], rows
+
+    def clear(self) -> None:
+        self.seen = 0
+
+    def state(self) -> dict[str, Any]:
+        return {"seen": self.seen}
+
+    def load(self, state: dict[str, Any]) -> None:
+        self.seen = int(state["seen"])
+
+
+class ReplayBuffer:
+    """Base class: preallocated storage, task index, random generator, ratio recorder.
+
+    A policy subclass names itself (:attr:`policy`), picks a :class:`Placement`
+    (:meth:`_make_placement`) and, to decide the batch composition, sets ``_composes`` and
+    implements :meth:`_quotas`. Build buffers with :func:`legion.replay.make_buffer` or a
+    policy class; this class is not meant to be instantiated directly.
+    """
+
+    policy: ClassVar[str] = ""
+    _composes: bool = False  # True when _quotas decides the batch composition
+
+    def __init__(
+        self,
+        obs_dim: int,
+        capacity: int,
+        *,
+        action_dim: int = 4,
+        seed: int = 0,
+        record_every: int = 1000,
+    ) -> None:
+        self.obs_dim = _positive(obs_dim, "obs_dim")
+        self.action_dim = _positive(action_dim, "action_dim")
+        self.capacity = _positive(capacity, "capacity")
+        self.record_every = _positive(record_every, "record_every")
+        self.seed = _int(seed, "seed")
+        n, d, a = self.capacity, self.obs_dim, self.action_dim
+        self._obs = np.empty((n, d), np.float32)
+        self._action = np.empty((n, a), np.float32)
+        self._reward = np.empty(n, np.float32)
+        self._next_obs = np.empty((n, d), np.float32)
+        self._terminal = np.empty(n, np.bool_)
+        self._task = np.empty(n, np.int32)  # valid below self._hw; -1 marks an empty slot
+        self._index = TaskIndex(n)
+        self._ratio = RatioRecorder(self.record_every)
+        self.rng = np.random.default_rng(self.seed)
+        self._ids: list[int] = []  # known task ids, ascending (one index block each)
+        self._ids_arr = np.zeros(0, np.int64)
+        self._rank: dict[int, int] = {}
+        self._hw = 0  # high-water mark: slots >= _hw were never written
+        self._n_added = 0
+        self._placement: Placement = self._make_placement()
+
+    def _make_placement(self) -> Placement:
+        """Where new transitions go; set by each policy."""
+        raise NotImplementedError
+
+    # --------------------------------------------------------------- queries
+    def __len__(self) -> int:
+        """Number of stored transitions."""
+        return self._index.total
+
+    @property
+    def n_added(self) -> int:
+        """Transitions offered to :meth:`add`/:meth:`add_batch` so far (stored or not)."""
+        return self._n_added
+
+    @property
+    def task_ids(self) -> list[int]:
+        """Ids of the tasks that have stored transitions, ascending."""
+        return [t for t, c in zip(self._ids, self._index.count) if c]
+
+    def task_counts(self) -> dict[int, int]:
+        """Stored transitions per task id (tasks with data only)."""
+        return {t: c for t, c in zip(self._ids, self._index.count) if c}
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the storage once every slot is written (task index included)."""
+        return self.capacity * bytes_per_transition(self.obs_dim, self.action_dim)
+
+    def config(self) -> dict[str, Any]:
+        """Constructor arguments (JSON-safe) that rebuild an empty buffer like this one."""
+        return {
+            "obs_dim": self.obs_dim,
+            "action_dim": self.action_dim,
+            "capacity": self.capacity,
+            "record_every": self.record_every,
+            "seed": self.seed,
+        }
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(obs_dim={self.obs_dim}, capacity={self.capacity}, "
+            f"stored={len(self)}, tasks={self.task_counts()})"
+        )
+
+    # ------------------------------------------------------------- task ids
+    def _check_task(self, task_id: Any) -> int:
+        tid = _int(task_id, "task_id")
+        if not 0 <= tid <= MAX_TASK_ID:
+            raise LegionError(f"task_id must be in [0, {MAX_TASK_ID}], got {tid}")
+        return tid
+
+    def _register(self, tid: int) -> int:
+        """The block of ``tid``, created (with its data-ratio column) on first sight."""
+        rank = self._rank.get(tid)
+        if rank is not None:
+            return rank
+        rank = bisect.bisect_left(self._ids, tid)
+        self._ids.insert(rank, tid)
+        self._ids_arr = np.asarray(self._ids, dtype=np.int64)
+        self._rank = {t: i for i, t in enumerate(self._ids)}
+        self._index.add_block(rank)
+        self._ratio.insert_task(rank, tid)
+        self._on_new_block(rank)
+        return rank
+
+    def _on_new_block(self, rank: int) -> None:
+        """Hook for policies that keep per-block state."""
+
+    def _ranks_of(self, task_ids: np.ndarray) -> np.ndarray:
+        return np.searchsorted(self._ids_arr, task_ids)
+
+    # ----------------------------------------------------------------- adding
+    def add(
+        self,
+        obs: Any,
+        action: Any,
+        reward: float,
+        next_obs: Any,
+        terminal: bool,
+        task_id: int,
+    ) -> None:
+        """Add one transition (``terminal``: a true termination, not a time limit)."""
+        tid = self._check_task(task_id)
+        obs = np.asarray(obs)
+        next_obs = np.asarray(next_obs)
+        action = np.asarray(action)
+        if obs.shape != (self.obs_dim,) or next_obs.shape != (self.obs_dim,):
+            raise LegionError(
+                f"obs and next_obs must have shape ({self.obs_dim},), "
+                f"got {obs.shape} and {next_obs.shape}"
+            )
+        if action.shape != (self.action_dim,):
+            raise LegionError(f"action must have shape ({self.action_dim},), got {action.shape}")
+        rank = self._register(tid)
+        slot = self._claim_one(rank, tid)
+        self._n_added += 1
+        if slot < 0:
+            return
+        index = self._index
+        if slot >= self._hw:
+            self._hw = slot + 1
+            index.insert(slot, rank)
+        else:
+            old = int(self._task[slot])
+            if old < 0:
+                index.insert(slot, rank)
+            else:
+                index.move(slot, self._rank[old], rank)
+        self._obs[slot] = obs
+        self._action[slot] = action
+        self._reward[slot] = reward
+        self._next_obs[slot] = next_obs
+        self._terminal[slot] = terminal
+        self._task[slot] = tid
+
+    def add_batch(
+        self,
+        obs: Any,
+        action: Any,
+        reward: Any,
+        next_obs: Any,
+        terminal: Any,
+        task_id: Any,
+    ) -> None:
+        """Add ``n`` transitions at once; the result equals ``n`` calls of :meth:`add`.
+
+        ``task_id`` is one id for all rows or an array of shape (n,). Stored contents,
+        counters and evictions are exactly those of the sequential calls (the order of
+        slots inside the task index may differ, and with it which slot a later random
+        draw lands on).
+        """
+        obs = np.asarray(obs, dtype=np.float32)
+        next_obs = np.asarray(next_obs, dtype=np.float32)
+        action = np.asarray(action, dtype=np.float32)
+        reward = np.asarray(reward, dtype=np.float32)
+        terminal = np.asarray(terminal, dtype=np.bool_)
+        if obs.ndim != 2:
+            raise LegionError(f"obs must have shape (n, {self.obs_dim}), got {obs.shape}")
+        n = obs.shape[0]
+        expected = {
+            "obs": (obs, (n, self.obs_dim)),
+            "next_obs": (next_obs, (n, self.obs_dim)),
+            "action": (action, (n, self.action_dim)),
+            "reward": (reward, (n,)),
+            "terminal": (terminal, (n,)),
+        }
+        for name, (value, shape) in expected.items():
+            if value.shape != shape:
+                raise LegionError(f"{name} must have shape {shape}, got {value.shape}")
+        tids = np.asarray(task_id)
+        if tids.ndim == 0:
+            tids = np.full(n, self._check_task(tids.item()), np.int64)
+        elif tids.shape != (n,) or not np.issubdtype(tids.dtype, np.integer):
+            raise LegionError(f"task_id must be one integer or {n} integers, got {tids.shape}")
+        else:
+            tids = tids.astype(np.int64)
+            if n and (tids.min() < 0 or tids.max() > MAX_TASK_ID):
+                raise LegionError(f"task ids must be in [0, {MAX_TASK_ID}]")
+        if n == 0:
+            return
+        for tid in np.unique(tids):
+            self._register(int(tid))
+        data = (obs, action, reward, next_obs, terminal)
+        self._add_many(data, tids, self._ranks_of(tids))
+
+    def _add_many(self, data: tuple, tids: np.ndarray, ranks: np.ndarray) -> None:
+        """Claim slots for a batch and write it; policies may split the batch first."""
+        slots, sel = self._claim_many(tids, ranks)
+        self._n_added += tids.shape[0]
+        if sel is not None:
+            data = tuple(x[sel] for x in data)
+            tids, ranks = tids[sel], ranks[sel]
+        self._write_many(slots, tids, ranks, data)
+
+    def _write_many(self, slots: np.ndarray, tids, ranks, data: tuple) -> None:
+        """Write rows to distinct ``slots`` and update the task index."""
+        m = slots.shape[0]
+        if m == 0:
+            return
+        index = self._index
+        old = np.full(m, -1, np.int64)
+        low = slots < self._hw
+        if low.any():
+            old[low] = self._task[slots[low]]
+        filled = old >= 0
+        old_ranks = np.full(m, -1, np.int64)
+        if filled.any():
+            old_ranks[filled] = self._ranks_of(old[filled])
+        moving = filled & (old_ranks != ranks)
+        n_moves = int(moving.sum())
+        if n_moves > max(1024, index.total // 64):
+            self._task[slots] = tids
+            self._hw = max(self._hw, int(slots.max()) + 1)
+            self._rebuild_index()
+        else:
+            empty = ~filled
+            if empty.any():
+                e_slots, e_ranks = slots[empty], ranks[empty]
+                for r in np.unique(e_ranks):
+                    index.insert_many(e_slots[e_ranks == r], int(r))
+            for i in np.flatnonzero(moving):
+                index.move(int(slots[i]), int(old_ranks[i]), int(ranks[i]))
+            self._task[slots] = tids
+            self._hw = max(self._hw, int(slots.max()) + 1)
+        obs, action, reward, next_obs, terminal = data
+        self._obs[slots] = obs
+        self._action[slots] = action
+        self._reward[slots] = reward
+        self._next_obs[slots] = next_obs
+        self._terminal[slots] = terminal
+
+    def _rebuild_index(self) -> None:
+        slots = np.flatnonzero(self._task[: self._hw] >= 0)
+        self._index.rebuild(slots, self._ranks_of(self._task[slots]))
+
+    def _evict_block(self, rank: int) -> int:
+        """Drop every stored transition of one task; return how many were dropped."""
+        slots = self._index.remove_block(rank)
+        self._task[slots] = -1
+        return int(slots.shape[0])
+
+    def clear(self) -> None:
+        """Drop every stored transition (counters of added transitions and ratio records stay)."""
+        self._task[: self._hw] = -1
+        self._index.clear()
+        self._hw = 0
+        self._placement.clear()
+        self._on_clear()
+
+    def _on_clear(self) -> None:
+        """Hook: reset the policy's own state (the write position is reset here)."""
+
+    # ---- policy hooks
+    def _claim_one(self, rank: int, tid: int) -> int:
+        """The slot for the next transition, or -1 to drop it; evict as needed."""
+        return self._placement.claim_one(self.rng)
+
+    def _claim_many(self, tids: np.ndarray, ranks: np.ndarray) -> tuple[np.ndarray, Any]:
+        """Distinct slots for a batch and the batch rows they take (``None``: all rows)."""
+        return self._placement.claim_many(tids.shape[0], self.rng)
+
+    def _quotas(self, batch_size: int, counts: np.ndarray) -> np.ndarray | None:
+        """Transitions per task for one batch (``counts``: stored per task), or ``None``
+        for plain uniform sampling over the stored transitions."""
+        return None
+
+    # --------------------------------------------------------------- sampling
+    def _selected_ranks(self, tasks: Any) -> np.ndarray:
+        counts = self._index.count
+        if tasks is None:
+            if self._index.total == 0:
+                raise LegionError("cannot sample from an empty replay buffer")
+            return np.asarray([r for r, c in enumerate(counts) if c], dtype=np.int64)
+        wanted = sorted({self._check_task(t) for t in np.atleast_1d(np.asarray(tasks)).tolist()})
+        ranks = [self._rank[t] for t in wanted if t in self._rank and counts[self._rank[t]]]
+        if not ranks:
+            raise LegionError(f"no stored transitions of tasks {wanted} (stored: {self.task_ids})")
+        return np.asarray(ranks, dtype=np.int64)
+
+    def sample(
+        self,
+        batch_size: int,
+        tasks: Any = None,
+        *,
+        out: Batch | None = None,
+        record: bool = True,
+    ) -> Batch:
+        """Draw a training batch whose task composition follows the policy.
+
+        ``tasks`` restricts the batch to these task ids (ids without stored data are
+        skipped; if none has data this raises), and the policy's composition rule is then
+        applied among them. With ``out`` the rows are written into its arrays (see
+        :meth:`Batch.allocate`). ``record`` adds the batch's per-task counts to the
+        data-ratio record (the paper's Fig. 4b). Transitions are drawn with replacement.
+        """
+        b = _positive(batch_size, "batch_size")
+        index = self._index
+        ranks = None if tasks is None and not self._composes else self._selected_ranks(tasks)
+        quotas = None
+        if ranks is not None:
+            counts = np.asarray(index.count, dtype=np.int64)[ranks]
+            quotas = self._quotas(b, counts)
+        if quotas is None:
+            if ranks is None:
+                if index.total == 0:
+                    raise LegionError("cannot sample from an empty replay buffer")
+                pos = self.rng.integers(0, index.total, size=b)
+            else:
+                pos = index.positions_uniform(ranks, b, self.rng)
+            if record:
+                ranks_drawn = index.ranks_of_positions(pos)
+                counts_by_rank = np.bincount(ranks_drawn, minlength=index.n_blocks)
+        else:
+            pos = index.positions_of(ranks, quotas, self.rng)
+            if record:
+                counts_by_rank = np.zeros(index.n_blocks, np.int64)
+                counts_by_rank[ranks] = quotas
+        batch = self._gather(index.order[pos], out)
+        if record:
+            self._ratio.observe(counts_by_rank, self._n_added)
+        return batch
+
+    def sample_uniform(self, n: int, tasks: Any = None, *, replace: bool = True) -> Batch:
+        """``n`` transitions drawn uniformly from all stored ones (or those of ``tasks``).
+
+        Independent of the policy's batch composition and never recorded in the data
+        ratio: for refitting a model on the buffer's contents (the knowledge space is
+        refit on 3,000 observations drawn this way). ``replace=False`` draws distinct
+        transitions (``n`` must not exceed what is stored).
+        """
+        n = _positive(n, "n")
+        index = self._index
+        ranks = self._selected_ranks(tasks)
+        available = int(np.asarray(index.count, dtype=np.int64)[ranks].sum())
+        if replace:
+            u = self.rng.integers(0, available, size=n)
+        else:
+            if n > available:
+                raise LegionError(
+                    f"cannot draw {n} distinct transitions, only {available} are stored"
+                )
+            u = self.rng.choice(available, size=n, replace=False)
+        # Without ``tasks`` all blocks with data are contiguous from position 0.
+        pos = u if tasks is None else index.union_positions(ranks, u)
+        return self._gather(index.order[pos], None)
+
+    def _gather(self, slots: np.ndarray, out: Batch | None) -> Batch:
+        if out is None:
+            return Batch(
+                obs=self._obs[slots],
+                action=self._action[slots],
+                reward=self._reward[slots],
+                next_obs=self._next_obs[slots],
+                terminal=self._terminal[slots],
+                task=self._task[slots],
+            )
+        if len(out) != slots.shape[0]:
+            raise LegionError(f"out holds {len(out)} rows, the batch has {slots.shape[0]}")
+        np.take(self._obs, slots, axis=0, out=out.obs)
+        np.take(self._action, slots, axis=0, out=out.action)
+        np.take(self._reward, slots, out=out.reward)
+        np.take(self._next_obs, slots, axis=0, out=out.next_obs)
+        np.take(self._terminal, slots, out=out.terminal)
+        np.take(self._task, slots, out=out.task)
+        return out
+
+    # ------------------------------------------------------------ data ratio
+    def data_ratio(self, include_partial: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """``(steps, shares)`` of the recorded batches (the paper's Fig. 4b).
+
+        ``steps`` (n_records,) is the number of transitions added when each window of
+        ``record_every`` samples closed; ``shares`` (n_records, n_tasks) the fraction of the
+        window's sampled transitions per task, columns in ascending task id (see
+        :meth:`data_ratio_table` for the ids and raw counts). Every row sums to 1.
+        """
+        table = self.data_ratio_table(include_partial)
+        return table.steps, table.shares
+
+    def data_ratio_table(self, include_partial: bool = True) -> DataRatio:
+        """All data-ratio records: steps, updates, task ids, counts and shares."""
+        return self._ratio.table(self._n_added, include_partial)
+
+    # ------------------------------------------------------------------ state
+    def _extra_state(self) -> dict[str, Any]:
+        """Policy counters (JSON-safe)."""
+        return {"placement": self._placement.state()}
+
+    def _load_extra_state(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`_extra_state`."""
+        self._placement.load(state["placement"])
+
+    def state_dict(self) -> dict[str, Any]:
+        """The whole buffer as ``{"meta": JSON-safe dict, "arrays": {name: ndarray}}``.
+
+        Arrays cover only the written part of the storage and are views of the live
+        buffer (copy them if the buffer keeps changing before they are written).
+        """
+        hw, total = self._hw, self._index.total
+        ratio_meta, ratio_arrays = self._ratio.state()
+        meta = {
+            "format": FORMAT,
+            "version": FORMAT_VERSION,
+            "policy": self.policy,
+            "config": self.config(),
+            "high_water": hw,
+            "n_added": self._n_added,
+            "task_ids": list(self._ids),
+            "policy_state": self._extra_state(),
+            "rng": self.rng.bit_generator.state,
+            "ratio": ratio_meta,
+        }
+        arrays = {
+            "obs": self._obs[:hw],
+            "action": self._action[:hw],
+            "reward": self._reward[:hw],
+            "next_obs": self._next_obs[:hw],
+            "terminal": self._terminal[:hw],
+            "task": self._task[:hw],
+            "order": self._index.order[:total],
+            **ratio_arrays,
+        }
+        return {"meta": meta, "arrays": arrays}
+
+    def load_state_dict(self, state: dict[str, Any], source: str = "state") -> None:
+        """Restore :meth:`state_dict` output exactly; raises :class:`LegionError` (naming
+        ``source``) on a mismatched configuration or inconsistent content."""
+        try:
+            meta, arrays = state["meta"], state["arrays"]
+            self._load(meta, arrays, source)
+        except LegionError:
+            raise
+        except (KeyError, TypeError, ValueError, IndexError, AttributeError) as e:
+            problem = f"invalid replay buffer state ({type(e).__name__}: {e})"
+            raise LegionError(f"{source}: {problem}") from None
+
+    def _load(self, meta: dict, arrays: dict, source: str) -> None:
+        def bad(problem: str) -> LegionError:
+            return LegionError(f"{source}: {problem}")
+
+        if meta.get("format") != FORMAT:
+            raise bad(f"not a replay buffer file (format {meta.get('format')!r})")
+        if meta.get("version") != FORMAT_VERSION:
+            raise bad(f"unsupported replay format version {meta.get('version')!r}")
+        if meta.get("policy") != self.policy:
+            raise bad(f"holds a {meta.get('policy')!r} buffer, this one is {self.policy!r}")
+        theirs, ours = dict(meta["config"]), self.config()
+        theirs.pop("seed", None)
+        ours.pop("seed", None)
+        diff = [
+            f"{k}: file {theirs.get(k)!r}, buffer {v!r}"
+            for k, v in ours.items()
+            if theirs.get(k) != v
+        ]
+        if diff:
+            raise bad("configuration mismatch (" + "; ".join(diff) + ")")
+        hw = int(meta["high_water"])
+        if not 0 <= hw <= self.capacity:
+            raise bad(f"high_water {hw} outside [0, {self.capacity}]")
+        d, a = self.obs_dim, self.action_dim
+        shapes = {
+            "obs": ((hw, d), np.float32),
+            "action": ((hw, a), np.float32),
+            "reward": ((hw,), np.float32),
+            "next_obs": ((hw, d), np.float32),
+            "terminal": ((hw,), np.bool_),
+            "task": ((hw,), np.int32),
+        }
+        loaded = {}
+        for name, (shape, dtype) in shapes.items():
+            if name not in arrays:
+                raise bad(f"missing array {name!r}")
+            value = np.asarray(arrays[name])
+            if value.shape != shape or value.dtype != dtype:
+                raise bad(
+                    f"array {name!r} has shape {value.shape} and dtype {value.dtype}, "
+                    f"expected {shape} and {np.dtype(dtype)}"
+                )
+            loaded[name] = value
+        ids = [int(t) for t in meta["task_ids"]]
+        if ids != sorted(set(ids)) or any(not 0 <= t <= MAX_TASK_ID for t in ids):
+            raise bad("task_ids must be distinct, ascending and in range")
+        ids_arr = np.asarray(ids, dtype=np.int64)
+        task = loaded["task"]
+        filled = np.flatnonzero(task >= 0)
+        if np.any(task < -1) or not np.all(np.isin(task[filled], ids_arr)):
+            raise bad("array 'task' holds ids that are not among task_ids")
+        order = np.asarray(arrays.get("order", np.zeros(0, np.int64)))
+        if order.ndim != 1 or not np.issubdtype(order.dtype, np.integer):
+            raise bad("array 'order' must be a 1-d integer array")
+        if order.shape[0] != filled.shape[0]:
+            raise bad(f"order lists {order.shape[0]} slots, {filled.shape[0]} are filled")
+        if order.size and (order.min() < 0 or order.max() >= hw):
+            raise bad("order refers to slots outside the stored range")
+        if order.size and not np.array_equal(np.sort(order), filled):
+            raise bad("order is not a permutation of the filled slots")
+        ranks = np.searchsorted(ids_arr, task[order]) if order.size else np.zeros(0, np.int64)
+        if ranks.size and np.any(np.diff(ranks) < 0):
+            raise bad("order is not grouped by task")
+        ratio_meta = meta["ratio"]
+        k = len(ids)
+        if [int(t) for t in ratio_meta["task_ids"]] != ids:
+            raise bad("data-ratio columns do not match task_ids")
+        n_rec = int(ratio_meta["n_records"])
+        for name, shape in (
+            ("ratio_steps", (n_rec,)),
+            ("ratio_updates", (n_rec,)),
+            ("ratio_counts", (n_rec, k)),
+            ("ratio_window", (k,)),
+        ):
+            if name not in arrays or np.asarray(arrays[name]).shape != shape:
+                raise bad(f"array {name!r} missing or not of shape {shape}")
+        rng = np.random.default_rng()
+        try:
+            rng.bit_generator.state = meta["rng"]
+        except (TypeError, ValueError, KeyError) as e:
+            raise bad(f"invalid random generator state ({e})") from None
+
+        # Everything checked: overwrite this buffer.
+        self._hw = hw
+        self._obs[:hw] = loaded["obs"]
+        self._action[:hw] = loaded["action"]
+        self._reward[:hw] = loaded["reward"]
+        self._next_obs[:hw] = loaded["next_obs"]
+        self._terminal[:hw] = loaded["terminal"]
+        self._task[:hw] = task
+        self._ids = ids
+        self._ids_arr = ids_arr
+        self._rank = {t: i for i, t in enumerate(ids)}
+        index = self._index
+        total = order.shape[0]
+        index.order[:total] = order
+        index.where[order] = np.arange(total, dtype=index.where.dtype)
+        counts = np.bincount(ranks, minlength=k) if k else np.zeros(0, np.int64)
+        index.count = [int(c) for c in counts]
+        index.start = [int(s) for s in np.concatenate([[0], np.cumsum(counts)[:-1]])][:k]
+        index.total = total
+        self._n_added = int(meta["n_added"])
+        self._ratio.load(ratio_meta, arrays)
+        self.rng = rng
+        self._load_extra_state(dict(meta["policy_state"]))
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the buffer to one ``.npz`` file (arrays plus a JSON string, no pickle).
+
+        The file is written next to ``path`` and renamed into place, so an interrupted
+        save never leaves a half-written file under ``path``.
+        """
+        path = Path(path)
+        state = self.state_dict()
+        arrays = dict(state["arrays"])
+        arrays[_META_KEY] = np.array(json.dumps(state["meta"]))
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+        return path
+
+    def load(self, path: str | os.PathLike) -> None:
+        """Load a file written by :meth:`save` into this buffer (same policy and config)."""
+        self.load_state_dict(read_state(path), source=str(path))
+
+
+def read_state(path: str | os.PathLike) -> dict[str, Any]:
+    """Read a replay file into ``{"meta": ..., "arrays": ...}``; LegionError if unreadable."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            if _META_KEY not in npz.files:
+                raise LegionError(f"{path}: not a replay buffer file (no metadata)")
+            meta = json.loads(str(npz[_META_KEY]))
+            arrays = {k: npz[k] for k in npz.files if k != _META_KEY}
+    except LegionError:
+        raise
+    except FileNotFoundError:
+        raise LegionError(f"{path}: replay buffer file not found") from None
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:
+        problem = f"cannot read replay buffer file ({type(e).__name__}: {e})"
+        raise LegionError(f"{path}: {problem}") from None
+    if not isinstance(meta, dict):
+        raise LegionError(f"{path}: replay metadata is not a JSON object")
+    return {"meta": meta, "arrays": arrays}
