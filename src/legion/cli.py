@@ -17,6 +17,7 @@ from legion.errors import LegionError
 COMMAND_MODULES = [
     "legion.tasks.cli",
     "legion.language.cli",
+    "legion.train.cli",
     "legion.metrics.cli",
 ]
 

@@ -1,0 +1,16 @@
+"""Agents: the SAC learner and the continual-learning methods built on its hooks."""
+
+from legion.agents.method import METHODS, FineTune, Method, TaskVisit, make_method, register
+from legion.agents.sac import SAC, STAT_NAMES, SACConfig
+
+__all__ = [
+    "METHODS",
+    "SAC",
+    "STAT_NAMES",
+    "FineTune",
+    "Method",
+    "SACConfig",
+    "TaskVisit",
+    "make_method",
+    "register",
+]

@@ -1,0 +1,142 @@
+"""The hook surface every continual-learning method implements.
+
+The learner (:mod:`legion.train.lifelong`) owns the environment, the replay buffer, the SAC
+update and the bookkeeping; a method changes only what it must through these hooks:
+
+==========================  ==================================================================
+``context_dim``             size of the context vector the networks are conditioned on
+``on_task_start(visit)``    a task begins (e.g. refit a knowledge space, snapshot weights)
+``on_task_end(visit)``      a task ends (e.g. estimate a Fisher matrix, prune)
+``context(obs, task_id)``   the context of a batch: z, a one-hot, an embedding, or None
+``auxiliary_loss(batch)``   a scalar added to the SAC loss (e.g. an L2/EWC penalty)
+``adjust_gradients()``      edit gradients before the optimiser step (A-GEM, PackNet)
+``after_update(batch)``     after each optimiser step (e.g. train an encoder every N steps)
+==========================  ==================================================================
+
+plus two switches, ``reset_optimizer`` (re-create Adam at each task switch, as the paper does)
+and ``reset_buffer`` (empty the replay buffer at each task switch, as plain fine-tuning does).
+
+A method is registered by name in :data:`METHODS`; ``legion train --agent NAME`` picks it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import torch
+
+if TYPE_CHECKING:
+    from legion.replay import TorchBatch
+    from legion.train.lifelong import Learner
+
+
+@dataclass(frozen=True)
+class TaskVisit:
+    """One visit of a task in a stream: ``index`` into the stream's unique tasks,
+    ``position`` in the stream's order, and the ``loop`` it belongs to."""
+
+    task: str
+    index: int
+    position: int
+    loop: int
+
+
+class Method:
+    """The default method: plain SAC with the defaults of every hook."""
+
+    name: ClassVar[str] = "sac"
+    help: ClassVar[str] = "plain SAC, replay kept across tasks"
+    reset_optimizer: ClassVar[bool] = True
+    reset_buffer: ClassVar[bool] = False
+
+    def __init__(self, **options: Any) -> None:
+        if options:
+            raise TypeError(f"{self.name} takes no options, got {sorted(options)}")
+        self.learner: Learner | None = None
+
+    def context_dim(self, obs_dim: int, n_tasks: int) -> int:
+        return 0
+
+    def setup(self, learner: Learner) -> None:
+        """Called once the learner (and its SAC) exist."""
+        self.learner = learner
+
+    def on_task_start(self, visit: TaskVisit) -> None:
+        pass
+
+    def on_task_end(self, visit: TaskVisit) -> None:
+        pass
+
+    def context(self, obs: torch.Tensor, task_id: torch.Tensor) -> torch.Tensor | None:
+        return None
+
+    def auxiliary_loss(self, batch: TorchBatch) -> torch.Tensor | None:
+        return None
+
+    def adjust_gradients(self) -> None:
+        pass
+
+    def after_update(self, batch: TorchBatch) -> None:
+        pass
+
+    def state_dict(self) -> dict[str, Any]:
+        """Tensors and JSON-safe values only (checkpoints never pickle)."""
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        pass
+
+    def describe(self) -> dict[str, Any]:
+        """What the run folder records about the method."""
+        return {
+            "name": self.name,
+            "reset_optimizer": self.reset_optimizer,
+            "reset_buffer": self.reset_buffer,
+        }
+
+
+class FineTune(Method):
+    """Plain SAC fine-tuned task after task with the replay buffer emptied at every switch:
+    the lower bound of continual learning (Continual World's fine-tuning)."""
+
+    name = "finetune"
+    help = "plain SAC fine-tuned task after task, buffer emptied at each switch (lower bound)"
+    reset_buffer = True
+
+
+class OneHot(Method):
+    """Plain SAC conditioned on a one-hot task id, replay kept (a multi-head-free upper
+    reference for lifelong runs; the multi-task mode's MT-SAC uses the same context)."""
+
+    name = "onehot"
+    help = "SAC conditioned on a one-hot task id, replay kept across tasks"
+
+    def context_dim(self, obs_dim: int, n_tasks: int) -> int:
+        self.n_tasks = n_tasks
+        return n_tasks
+
+    def context(self, obs: torch.Tensor, task_id: torch.Tensor) -> torch.Tensor:
+        return torch.nn.functional.one_hot(task_id, self.n_tasks).to(obs.dtype)
+
+
+METHODS: dict[str, Callable[..., Method]] = {m.name: m for m in (FineTune, Method, OneHot)}
+
+
+def register(cls: type[Method]) -> type[Method]:
+    """Class decorator: make a method available as ``--agent NAME``."""
+    METHODS[cls.name] = cls
+    return cls
+
+
+def make_method(name: str, **options: Any) -> Method:
+    from legion.errors import LegionError, closest
+
+    if name not in METHODS:
+        hint = closest(name, METHODS)
+        raise LegionError(
+            f"unknown agent {name!r}; valid agents: {', '.join(sorted(METHODS))}"
+            + (f" (closest: {', '.join(hint)})" if hint else "")
+        )
+    return METHODS[name](**options)

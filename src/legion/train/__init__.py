@@ -1,0 +1,1 @@
+"""Training: configuration and presets, the lifelong loop, run folders, checkpoints."""

@@ -1,0 +1,115 @@
+"""``legion train``: lifelong runs from presets and overrides; resume."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+#: Keys that may differ between a run and its resumption (they do not change results).
+RESUME_FREE_KEYS = {"progress", "threads", "tensorboard", "device"}
+
+
+def _agents_help() -> str:
+    from legion.agents import METHODS
+
+    return "\n".join(f"  {name:<16}{cls.help}" for name, cls in sorted(METHODS.items()))
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train",
+        help="train a lifelong run (or resume one)",
+        description="Train an agent on a task stream; every run writes a self-describing "
+        "folder (config, logs, curves, success matrix, metrics, checkpoints, report).",
+        epilog="agents (--agent NAME or agent=NAME):\n"
+        "(see `legion train --list-agents`)\n\n"
+        "overrides are key=value pairs, e.g. steps_per_task=20000 sac.batch_size=256 "
+        "replay.policy=fifo; `legion train --help-config` lists every key.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides")
+    p.add_argument("--preset", default="quick", help="paper, quick (default) or smoke")
+    p.add_argument("--agent", help="continual-learning method (see --list-agents)")
+    p.add_argument("--out", help="run folder to create (default: runs/PRESET-AGENT-seedN)")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR")
+    p.add_argument("--seed", type=int, help="shorthand for seed=N")
+    p.add_argument("--help-config", action="store_true", help="list every config key")
+    p.add_argument("--list-agents", action="store_true", help="list the available agents")
+    p.add_argument("--print-config", action="store_true", help="print the config and exit")
+    p.set_defaults(func=cmd_train)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from legion.errors import LegionError
+    from legion.train.config import PRESET_HELP, TrainConfig, all_keys, resolve_config
+
+    if args.list_agents:
+        print(_agents_help())
+        return 0
+    if args.help_config:
+        for key, (typ, doc) in all_keys().items():
+            name = getattr(typ, "__name__", str(typ))
+            print(f"{key:<28}{name:<12}{doc}")
+        print("\npresets: " + "; ".join(f"{k}: {v}" for k, v in PRESET_HELP.items()))
+        return 0
+    overrides = list(args.overrides)
+    if args.agent:
+        overrides.append(f"agent={args.agent}")
+    if args.seed is not None:
+        overrides.append(f"seed={args.seed}")
+
+    from legion.train.lifelong import Learner
+
+    if args.resume:
+        run_dir = Path(args.resume)
+        cfg_file = run_dir / "config.json"
+        if not cfg_file.exists():
+            raise LegionError(f"{run_dir} is not a run folder (it has no config.json)")
+        try:
+            saved = json.loads(cfg_file.read_text())["config"]
+            cfg = TrainConfig.from_dict(saved)
+        except (json.JSONDecodeError, KeyError, TypeError) as err:
+            raise LegionError(f"{cfg_file} is not a valid run configuration: {err}") from None
+        if overrides:
+            from legion.train.config import apply_overrides
+
+            wanted = apply_overrides(cfg.to_dict(), overrides)
+            conflicts = [
+                k
+                for k in all_keys()
+                if k not in RESUME_FREE_KEYS and _get(wanted, k) != _get(saved, k)
+            ]
+            if conflicts:
+                raise LegionError(
+                    f"cannot resume {run_dir} with different settings: "
+                    + ", ".join(
+                        f"{k} is {_get(saved, k)!r}, asked {_get(wanted, k)!r}" for k in conflicts
+                    )
+                    + "; nothing was changed"
+                )
+            cfg = TrainConfig.from_dict(wanted)
+        learner = Learner(cfg, run_dir, resume=True)
+    else:
+        cfg = resolve_config(args.preset, overrides)
+        if args.print_config:
+            print(json.dumps(cfg.to_dict(), indent=2))
+            return 0
+        out = Path(args.out or f"runs/{args.preset}-{cfg.agent}-seed{cfg.seed}")
+        learner = Learner(cfg, out)
+    summary = learner.train()
+    _print_summary(learner.run.path, summary)
+    return 0
+
+
+def _get(d: dict, dotted: str):
+    for part in dotted.split("."):
+        d = d.get(part, {}) if isinstance(d, dict) else {}
+    return d
+
+
+def _print_summary(path: Path, summary: dict) -> None:
+    print((path / "report.md").read_text())
+    m = summary["metrics"]
+    rate = m.get("env_steps_per_s")
+    print(f"run folder: {path}" + (f"  ({rate:.0f} env steps/s)" if rate else ""))

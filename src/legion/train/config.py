@@ -1,0 +1,261 @@
+"""Run configuration: one dataclass tree, named presets, ``key=value`` overrides.
+
+``legion train --preset quick sac.batch_size=256 steps_per_task=20000`` starts from the
+``quick`` preset and overrides two fields; ``legion train --help-config`` lists every field
+with its documentation. The resolved configuration is written to the run folder and is what
+``--resume`` continues with.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+from legion.agents.sac import SACConfig
+from legion.errors import LegionError, closest
+from legion.replay import ReplayConfig
+
+
+@dataclass
+class TrainConfig:
+    stream: str = "easy-to-hard"
+    """Task stream: a name (easy-to-hard, reverse, random, few-shot), a list a,b,c or a file."""
+    steps_per_task: int = 1_000_000
+    """Env steps spent on each task."""
+    loops: int = 0
+    """Repetitions of the stream (0: the stream's default, 3 for few-shot, else 1)."""
+    agent: str = "finetune"
+    """Continual-learning method (``legion train --help`` lists them)."""
+    seed: int = 0
+    """Seed of everything: layouts, networks, replay sampling, exploration."""
+    obs_layout: str = "paper12"
+    """Observation layout: paper12 (the paper's 12-d state) or full39."""
+    layout_mode: str = "fixed"
+    """Object/goal layouts: fixed (one per task and seed, as the authors ran) or random."""
+    episode_steps: int = 150
+    """Steps per episode (episodes end by truncation)."""
+    warmup_steps: int = 1500
+    """Uniform random-action steps at the start of every task."""
+    updates_per_step: float = 1.0
+    """Gradient updates per env step (fractions allowed, e.g. 0.5)."""
+    eval_every: int = 10_000
+    """Evaluate every task of the stream every this many env steps (and at each task end)."""
+    eval_episodes: int = 10
+    """Evaluation episodes per task (deterministic actions)."""
+    checkpoint_every: int = 50_000
+    """Checkpoint at the first episode boundary after every this many env steps (0: never)."""
+    log_every: int = 1_000
+    """Training statistics are averaged and written every this many env steps."""
+    device: str = "cpu"
+    """Torch device: cpu or cuda."""
+    threads: int = 0
+    """Torch intra-op threads (0: all cores)."""
+    progress: bool = True
+    """Show a progress bar."""
+    tensorboard: bool = True
+    """Also write TensorBoard event files."""
+    sac: SACConfig = field(default_factory=SACConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        data = dict(data)
+        sac = SACConfig(**data.pop("sac", {}))
+        replay = ReplayConfig(**data.pop("replay", {}))
+        return cls(**data, sac=sac, replay=replay)
+
+
+PAPER_SAC = SACConfig(hidden=300, layers=4, style="paper", batch_size=512)
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {
+        "stream": "easy-to-hard",
+        "steps_per_task": 1_000_000,
+        "layout_mode": "fixed",
+        "warmup_steps": 1500,
+        "eval_every": 10_000,
+        "eval_episodes": 10,
+        "checkpoint_every": 50_000,
+        "sac": dataclasses.asdict(PAPER_SAC),
+        "replay": {"policy": "perfect-memory", "capacity": 10_000_000},
+    },
+    "quick": {
+        "stream": "reach,drawer-close,button-press",
+        "steps_per_task": 40_000,
+        "layout_mode": "fixed",
+        "warmup_steps": 1500,
+        "eval_every": 5_000,
+        "eval_episodes": 10,
+        "checkpoint_every": 20_000,
+        "sac": {"hidden": 256, "layers": 2, "style": "relu", "batch_size": 128},
+    },
+    "smoke": {
+        "stream": "reach,drawer-close",
+        "steps_per_task": 1_500,
+        "layout_mode": "fixed",
+        "warmup_steps": 300,
+        "eval_every": 750,
+        "eval_episodes": 2,
+        "checkpoint_every": 600,
+        "log_every": 150,
+        "sac": {"hidden": 64, "layers": 2, "style": "relu", "batch_size": 64},
+    },
+}
+PRESET_HELP = {
+    "paper": "the paper: 10 tasks x 1M steps, the authors' networks and settings (GPU-sized)",
+    "quick": "three tasks that SAC learns on a 2-core CPU; shows learning and forgetting",
+    "smoke": "two tasks, a few thousand steps, tiny networks: for tests",
+}
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def all_keys(cls: type = TrainConfig, prefix: str = "") -> dict[str, tuple[Any, str]]:
+    """Every settable key (dotted for nested sections) with its type and documentation."""
+    docs = _field_docs(cls)
+    out: dict[str, tuple[Any, str]] = {}
+    for f in dataclasses.fields(cls):
+        typ = _field_types(cls)[f.name]
+        if dataclasses.is_dataclass(typ):
+            out.update(all_keys(typ, f"{prefix}{f.name}."))
+        else:
+            out[prefix + f.name] = (typ, docs.get(f.name, ""))
+    return out
+
+
+def _field_docs(cls: type) -> dict[str, str]:
+    """Field docstrings (the string literal after each field) read from the source."""
+    import ast
+    import inspect
+    import textwrap
+
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    except (OSError, TypeError):
+        return {}
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    docs: dict[str, str] = {}
+    for node, nxt in zip(body, body[1:]):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(nxt, ast.Expr)
+            and isinstance(nxt.value, ast.Constant)
+            and isinstance(nxt.value.value, str)
+        ):
+            docs[node.target.id] = nxt.value.value.strip()
+    return docs
+
+
+def _parse_value(key: str, raw: str, typ: Any) -> Any:
+    origin = typing.get_origin(typ)
+    args = typing.get_args(typ)
+    if origin in (types.UnionType, typing.Union):
+        if raw.lower() in ("none", "null") and type(None) in args:
+            return None
+        typ = next(a for a in args if a is not type(None))
+    try:
+        if typ is bool:
+            low = raw.lower()
+            if low in ("1", "true", "yes", "on"):
+                return True
+            if low in ("0", "false", "no", "off"):
+                return False
+            raise ValueError(raw)
+        if typ is int:
+            return int(float(raw)) if ("e" in raw.lower() and raw.lower() != "e") else int(raw)
+        if typ is float:
+            return float(raw)
+        return str(raw)
+    except ValueError:
+        raise LegionError(
+            f"override {key}={raw!r}: expected {getattr(typ, '__name__', typ)}"
+        ) from None
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Apply ``key=value`` strings (dotted keys for nested sections) to a config dict."""
+    keys = all_keys()
+    data = json.loads(json.dumps(data))
+    for item in overrides:
+        if "=" not in item:
+            raise LegionError(f"override {item!r} is not of the form key=value")
+        key, raw = item.split("=", 1)
+        key = key.strip().replace("-", "_")
+        if key not in keys:
+            hint = closest(key, keys)
+            raise LegionError(
+                f"unknown config key {key!r}"
+                + (f" (closest: {', '.join(hint)})" if hint else "")
+                + f"; valid keys: {', '.join(keys)}"
+            )
+        value = _parse_value(key, raw.strip(), keys[key][0])
+        node = data
+        *parents, leaf = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    return data
+
+
+def resolve_config(preset: str = "quick", overrides: list[str] | None = None) -> TrainConfig:
+    """The preset's configuration with ``overrides`` applied, validated."""
+    if preset not in PRESETS:
+        hint = closest(preset, PRESETS)
+        raise LegionError(
+            f"unknown preset {preset!r}; valid presets: {', '.join(PRESETS)}"
+            + (f" (closest: {', '.join(hint)})" if hint else "")
+        )
+    base = TrainConfig().to_dict()
+    preset_data = PRESETS[preset]
+    for k, v in preset_data.items():
+        if isinstance(v, dict):
+            base[k].update(v)
+        else:
+            base[k] = v
+    data = apply_overrides(base, overrides or [])
+    cfg = TrainConfig.from_dict(data)
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg: TrainConfig) -> None:
+    """Range checks that would otherwise fail deep inside a run."""
+    from legion.tasks.env import check_layout_mode, check_obs_layout
+
+    check_obs_layout(cfg.obs_layout)
+    check_layout_mode(cfg.layout_mode)
+    positive = {
+        "steps_per_task": cfg.steps_per_task,
+        "episode_steps": cfg.episode_steps,
+        "eval_every": cfg.eval_every,
+        "eval_episodes": cfg.eval_episodes,
+        "log_every": cfg.log_every,
+        "sac.batch_size": cfg.sac.batch_size,
+        "sac.hidden": cfg.sac.hidden,
+        "sac.layers": cfg.sac.layers,
+    }
+    for key, value in positive.items():
+        if value < 1:
+            raise LegionError(f"config key {key} must be >= 1, got {value}")
+    for key, value in {
+        "warmup_steps": cfg.warmup_steps,
+        "checkpoint_every": cfg.checkpoint_every,
+        "loops": cfg.loops,
+        "threads": cfg.threads,
+    }.items():
+        if value < 0:
+            raise LegionError(f"config key {key} must be >= 0, got {value}")
+    if cfg.updates_per_step < 0:
+        raise LegionError(f"config key updates_per_step must be >= 0, got {cfg.updates_per_step}")
+    if cfg.sac.style not in ("relu", "paper"):
+        raise LegionError(f"config key sac.style must be 'relu' or 'paper', got {cfg.sac.style!r}")

@@ -1,0 +1,424 @@
+"""The lifelong training loop: one task after another, every task evaluated throughout.
+
+For each visit of the stream (task, position, loop):
+
+1. the method's ``on_task_start`` hook runs; the optimiser is re-created and/or the replay
+   buffer emptied when the method says so;
+2. ``warmup_steps`` uniform random actions, then actions from the policy; every env step is
+   stored in the replay buffer and followed by ``updates_per_step`` SAC updates (after the
+   warm-up);
+3. every ``eval_every`` global steps, and at the end of the visit, **all** tasks of the stream
+   are evaluated by the vectorised evaluator (deterministic actions);
+4. ``on_task_end`` runs.
+
+Checkpoints are written at episode boundaries (and task ends), where the only environment
+state is its layout generator, so a resumed run continues bit for bit: the same curves as a
+run never interrupted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from legion.agents.method import Method, TaskVisit, make_method
+from legion.agents.sac import SAC, STAT_NAMES
+from legion.errors import LegionError
+from legion.replay import Batch
+from legion.tasks.catalogue import load_catalogue
+from legion.tasks.env import OBS_LAYOUTS, NonFiniteObservation, TaskEnv
+from legion.tasks.evaluate import EvalResult, Evaluator
+from legion.tasks.streams import Stream, parse_stream
+from legion.train.checkpoint import CheckpointWriter, latest_checkpoint, load_checkpoint
+from legion.train.config import TrainConfig
+from legion.train.rundir import RunFolder
+
+ACTION_DIM = 4
+#: Seed offset between loops of a stream in ``random`` layout mode (a revisit sees new
+#: layouts; in ``fixed`` mode it sees the task's one layout again).
+LOOP_SEED_STRIDE = 100_003
+
+
+class NonFiniteError(LegionError):
+    """A loss or observation became NaN/inf; the run stopped, its last checkpoint is intact."""
+
+
+@dataclass
+class Position:
+    """Where the loop is: visit index into the stream's schedule, step within the visit,
+    global env step."""
+
+    visit: int = 0
+    step: int = 0
+    global_step: int = 0
+
+
+class Learner:
+    """Owns the run: stream, method, SAC, replay, environments, evaluator, run folder."""
+
+    def __init__(self, cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False) -> None:
+        self.cfg = cfg
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        self.device = torch.device(cfg.device)
+        self.catalogue = load_catalogue()
+        self.stream: Stream = parse_stream(
+            cfg.stream,
+            steps_per_task=cfg.steps_per_task,
+            loops=cfg.loops or None,
+            seed=cfg.seed,
+            catalogue=self.catalogue,
+        )
+        self.tasks = self.stream.unique_tasks
+        self.schedule = [
+            TaskVisit(task=t, index=self.tasks.index(t), position=p, loop=loop)
+            for loop, p, t in self.stream.schedule
+        ]
+        self.obs_dim = OBS_LAYOUTS[cfg.obs_layout]
+        torch.manual_seed(cfg.seed)
+        self.method: Method = make_method(cfg.agent)
+        ctx_dim = self.method.context_dim(self.obs_dim, len(self.tasks))
+        self.sac = SAC(self.obs_dim, ACTION_DIM, ctx_dim, len(self.tasks), cfg.sac, self.device)
+        self.buffer = cfg.replay.build(self.obs_dim, ACTION_DIM, seed=cfg.seed)
+        if cfg.replay.policy == "perfect-memory" and cfg.replay.capacity < self.stream.total_steps:
+            raise LegionError(
+                f"replay.capacity={cfg.replay.capacity:,} is smaller than the stream's "
+                f"{self.stream.total_steps:,} steps: perfect memory must keep every transition"
+            )
+        self.method.setup(self)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.pos = Position()
+        self.evals: list[dict[str, Any]] = []
+        self.update_debt = 0.0
+        self.n_updates = 0
+        self.stats = torch.zeros(max(cfg.log_every, 1) * 4, len(STAT_NAMES))
+        self.stat_steps = np.zeros(self.stats.shape[0], dtype=np.int64)
+        self.n_stats = 0
+        self.train_seconds = 0.0
+        self.eval_seconds = 0.0
+        self._batch = Batch.allocate(cfg.sac.batch_size, self.obs_dim, ACTION_DIM)
+        self._tbatch = self._batch.to_torch(self.device)
+        self.evaluator = Evaluator(
+            self.tasks,
+            episodes=cfg.eval_episodes,
+            obs_layout=cfg.obs_layout,
+            layout_mode=cfg.layout_mode,
+            seed=cfg.seed,
+            max_episode_steps=cfg.episode_steps,
+            catalogue=self.catalogue,
+        )
+        self.run = RunFolder(run_dir, progress=cfg.progress, tensorboard=cfg.tensorboard)
+        self.writer = CheckpointWriter(self.run.path)
+        self._env_rng_state: dict[str, Any] | None = None
+        if resume:
+            self._restore()
+        else:
+            self.run.create(cfg, self.stream, self.method)
+
+    # ------------------------------------------------------------------ acting
+
+    def _tid(self, index: int | np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(index), dtype=torch.long, device=self.device)
+
+    def act(self, obs: np.ndarray, task_index: np.ndarray, deterministic: bool) -> np.ndarray:
+        """Actions for a batch of observations of the given tasks (indices into ``tasks``)."""
+        o = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+        tid = self._tid(task_index)
+        ctx = self.method.context(o, tid)
+        return self.sac.act(o, ctx, deterministic).cpu().numpy()
+
+    def evaluate(self) -> EvalResult:
+        t0 = time.perf_counter()
+        res = self.evaluator.run(lambda o, t: self.act(o, t, deterministic=True))
+        self.eval_seconds += time.perf_counter() - t0
+        return res
+
+    # ------------------------------------------------------------------ updating
+
+    def _update(self) -> None:
+        self.buffer.sample(self.cfg.sac.batch_size, out=self._batch)
+        b = self._tbatch
+        tid = b.task.long()
+        ctx = self.method.context(b.obs, tid)
+        next_ctx = self.method.context(b.next_obs, tid)
+        stats = self.sac.update(
+            b.obs,
+            b.action,
+            b.reward,
+            b.next_obs,
+            b.terminal.float(),
+            tid,
+            ctx,
+            next_ctx,
+            auxiliary_loss=self.method.auxiliary_loss(b),
+            adjust_gradients=self.method.adjust_gradients,
+        )
+        self.method.after_update(b)
+        if self.n_stats == self.stats.shape[0]:
+            self._flush_stats()
+        self.stats[self.n_stats] = stats
+        self.stat_steps[self.n_stats] = self.pos.global_step
+        self.n_stats += 1
+        self.n_updates += 1
+
+    def _flush_stats(self) -> None:
+        """Average the statistics since the last flush, check them, write one row."""
+        if self.n_stats == 0:
+            return
+        rows = self.stats[: self.n_stats]
+        finite = torch.isfinite(rows)
+        if not bool(finite.all()):
+            r, c = (~finite).nonzero()[0].tolist()
+            visit = self.schedule[min(self.pos.visit, len(self.schedule) - 1)]
+            raise NonFiniteError(
+                f"non-finite {STAT_NAMES[c]} at env step {int(self.stat_steps[r]):,} "
+                f"(task {visit.task!r}, loop {visit.loop + 1}); the run stopped, its last "
+                f"checkpoint ({self._latest_name()}) is intact"
+            )
+        mean = rows.mean(0).tolist()
+        self.run.log_train(
+            self.pos.global_step,
+            self.schedule[min(self.pos.visit, len(self.schedule) - 1)].task,
+            dict(zip(STAT_NAMES, mean)),
+            self.n_updates,
+            self.buffer_size(),
+        )
+        self.n_stats = 0
+
+    def buffer_size(self) -> int:
+        return len(self.buffer)
+
+    def _latest_name(self) -> str:
+        latest = latest_checkpoint(self.run.path)
+        return latest.name if latest else "none written yet"
+
+    # ------------------------------------------------------------------ the loop
+
+    def _env_for(self, visit: TaskVisit) -> TaskEnv:
+        seed = self.cfg.seed
+        if self.cfg.layout_mode == "random":
+            seed += visit.loop * LOOP_SEED_STRIDE
+        return TaskEnv(
+            self.catalogue.get(visit.task),
+            obs_layout=self.cfg.obs_layout,
+            layout_mode=self.cfg.layout_mode,
+            seed=seed,
+            max_episode_steps=self.cfg.episode_steps,
+        )
+
+    def train(self) -> dict[str, Any]:
+        """Run (or continue) the whole stream; returns the run's summary."""
+        total = self.stream.total_steps
+        bar = self.run.progress_bar(total, self.pos.global_step)
+        try:
+            while self.pos.visit < len(self.schedule):
+                self._run_visit(bar)
+            self._flush_stats()
+        except NonFiniteObservation as err:
+            visit = self.schedule[self.pos.visit]
+            raise NonFiniteError(
+                f"at env step {self.pos.global_step:,} (task {visit.task!r}): {err}; the run "
+                f"stopped, its last checkpoint ({self._latest_name()}) is intact"
+            ) from None
+        finally:
+            bar.close()
+        summary = self.run.finish(self.summary())
+        return summary
+
+    def _run_visit(self, bar) -> None:
+        cfg = self.cfg
+        visit = self.schedule[self.pos.visit]
+        env = self._env_for(visit)
+        if self.pos.step == 0:
+            if self.method.reset_optimizer:
+                self.sac.reset_optimizer()
+            if self.method.reset_buffer:
+                self.buffer.clear()
+            self.method.on_task_start(visit)
+            self.run.log(
+                f"task {self.pos.visit + 1}/{len(self.schedule)}: {visit.task} "
+                f"(loop {visit.loop + 1}) from step {self.pos.global_step:,}"
+            )
+        elif self._env_rng_state is not None and self.cfg.layout_mode == "random":
+            # resuming mid-visit at an episode boundary: the next reset draws the layout the
+            # uninterrupted run drew (fixed mode draws nothing after the first reset)
+            env.mw.np_random.bit_generator.state = self._env_rng_state
+        self._env_rng_state = None
+        obs, _ = env.reset()
+        ep_return, ep_success, ep_len = 0.0, False, 0
+        checkpoint_due = False
+        tid = np.array([visit.index])
+        t_last, s_last = time.perf_counter(), self.pos.global_step
+        t_visit = time.perf_counter()
+        while self.pos.step < cfg.steps_per_task:
+            if self.pos.step < cfg.warmup_steps:
+                action = self.rng.uniform(-1.0, 1.0, ACTION_DIM).astype(np.float32)
+            else:
+                action = self.act(obs[None], tid, deterministic=False)[0]
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            self.buffer.add(obs, action, reward, next_obs, terminated, visit.index)
+            obs = next_obs
+            ep_return += reward
+            ep_success |= info["success"]
+            ep_len += 1
+            self.pos.step += 1
+            self.pos.global_step += 1
+            if self.pos.step > cfg.warmup_steps and len(self.buffer) >= cfg.sac.batch_size:
+                self.update_debt += cfg.updates_per_step
+                while self.update_debt >= 1.0:
+                    self._update()
+                    self.update_debt -= 1.0
+            g = self.pos.global_step
+            if g % cfg.log_every == 0:
+                self._flush_stats()
+            if cfg.checkpoint_every and g % cfg.checkpoint_every == 0:
+                checkpoint_due = True
+            last_step = self.pos.step == cfg.steps_per_task
+            if g % cfg.eval_every == 0 or last_step:
+                self._evaluate_now(visit, end_of_task=last_step)
+            if terminated or truncated or last_step:
+                self.run.log_episode(g, visit, ep_return, ep_success, ep_len)
+                ep_return, ep_success, ep_len = 0.0, False, 0
+                if last_step:
+                    break
+                if checkpoint_due:
+                    self._env_rng_state = env.mw.np_random.bit_generator.state
+                    self.checkpoint()
+                    self._env_rng_state = None
+                    checkpoint_due = False
+                obs, _ = env.reset()
+            if g % 100 == 0:
+                now = time.perf_counter()
+                rate = (g - s_last) / max(now - t_last, 1e-9)
+                t_last, s_last = now, g
+                bar.update(g - bar.n)
+                bar.set_postfix_str(self.run.postfix(visit, rate, self.evals), refresh=False)
+        self.train_seconds += time.perf_counter() - t_visit
+        bar.update(self.pos.global_step - bar.n)
+        self.method.on_task_end(visit)
+        env.close()
+        self.pos.visit += 1
+        self.pos.step = 0
+        if cfg.checkpoint_every:
+            self.checkpoint()
+
+    def _evaluate_now(self, visit: TaskVisit, end_of_task: bool) -> None:
+        res = self.evaluate()
+        record = {
+            "step": self.pos.global_step,
+            "visit": self.pos.visit,
+            "loop": visit.loop,
+            "position": visit.position,
+            "trained_task": visit.task,
+            "step_in_task": self.pos.step,
+            "end_of_task": end_of_task,
+            "success": res.success_rate,
+            "return": {t: float(r) for t, r in zip(res.tasks, res.returns.mean(axis=1))},
+            "seconds": res.seconds,
+        }
+        self.evals.append(record)
+        self.run.log_eval(record)
+
+    # ------------------------------------------------------------------ results
+
+    def success_matrices(self) -> list[np.ndarray]:
+        """One matrix per loop: row = evaluated task, column = after training on the
+        column's task (the end-of-visit evaluation), as in the paper's Table 1."""
+        n = len(self.tasks)
+        out = []
+        for loop in range(self.stream.loops):
+            m = np.full((n, len(self.stream.tasks)), np.nan)
+            for rec in self.evals:
+                if rec["end_of_task"] and rec["loop"] == loop:
+                    for i, t in enumerate(self.tasks):
+                        m[i, rec["position"]] = rec["success"][t]
+            out.append(m)
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "global_step": self.pos.global_step,
+            "updates": self.n_updates,
+            "train_seconds": self.train_seconds,
+            "eval_seconds": self.eval_seconds,
+            "tasks": list(self.tasks),
+            "stream": self.stream.to_dict(),
+            "matrices": [m.tolist() for m in self.success_matrices()],
+            "evals": self.evals,
+            "data_ratio": self.buffer.data_ratio_table().rows(),
+            "data_ratio_header": self.buffer.data_ratio_table().header(),
+        }
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def checkpoint(self) -> Path:
+        self._check_finite_before_checkpoint()
+        tensors = {
+            "sac": self.sac.state_dict(),
+            "method": self.method.state_dict(),
+            "torch_rng": torch.get_rng_state(),
+            "stats": self.stats[: self.n_stats].clone(),
+        }
+        state = {
+            "position": dataclasses.asdict(self.pos),
+            "rng": self.rng.bit_generator.state,
+            "env_rng": self._env_rng_state,
+            "evals": self.evals,
+            "update_debt": self.update_debt,
+            "n_updates": self.n_updates,
+            "stat_steps": self.stat_steps[: self.n_stats].tolist(),
+            "train_seconds": self.train_seconds,
+            "eval_seconds": self.eval_seconds,
+            "run": self.run.state(),
+        }
+        path = self.writer.save(self.pos.global_step, tensors, state, self.buffer.save)
+        self.run.log(f"checkpoint {path.name}")
+        return path
+
+    def _check_finite_before_checkpoint(self) -> None:
+        rows = self.stats[: self.n_stats]
+        if self.n_stats and not bool(torch.isfinite(rows).all()):
+            self._flush_stats()  # raises with the step and tensor named
+
+    def _restore(self) -> None:
+        path = latest_checkpoint(self.run.path)
+        if path is None:
+            raise LegionError(
+                f"{self.run.path} has no checkpoint to resume from (it stopped before its first "
+                "checkpoint); start a new run"
+            )
+        tensors, state, replay_file = load_checkpoint(path)
+        self.sac.load_state_dict(tensors["sac"])
+        self.method.load_state_dict(tensors["method"])
+        torch.set_rng_state(tensors["torch_rng"])
+        self.buffer.load(replay_file)
+        self.rng.bit_generator.state = state["rng"]
+        self.pos = Position(**state["position"])
+        self._env_rng_state = state["env_rng"]
+        self.evals = state["evals"]
+        self.update_debt = state["update_debt"]
+        self.n_updates = state["n_updates"]
+        n = len(state["stat_steps"])
+        self.stats[:n] = tensors["stats"]
+        self.stat_steps[:n] = state["stat_steps"]
+        self.n_stats = n
+        self.train_seconds = state["train_seconds"]
+        self.eval_seconds = state["eval_seconds"]
+        self.run.resume(state["run"], self.pos.global_step)
+        self.run.log(f"resumed from {path.name} at step {self.pos.global_step:,}")
+
+
+def train(cfg: TrainConfig, out: str | Path) -> dict[str, Any]:
+    """Train a new run into ``out``."""
+    return Learner(cfg, out).train()
+
+
+def resume(out: str | Path, cfg: TrainConfig) -> dict[str, Any]:
+    """Continue the run in ``out`` from its latest checkpoint."""
+    return Learner(cfg, out, resume=True).train()

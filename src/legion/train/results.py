@@ -1,0 +1,159 @@
+"""A finished run's results: success matrices, curves, data ratio, metrics, summary, report."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from legion.metrics import SuccessMatrix, fewshot_improvement, lifelong_metrics
+
+
+def _matrix_name(loop: int) -> str:
+    return "success_matrix.csv" if loop == 0 else f"success_matrix_loop{loop + 1}.csv"
+
+
+def loop_curves(summary: dict[str, Any], task: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Success of ``task`` during each of its own visits: ``[(step_in_task, success), ...]``
+    per loop (the curves of the paper's Fig. 4c–g)."""
+    out = []
+    for loop in range(summary["stream"]["loops"]):
+        recs = [r for r in summary["evals"] if r["loop"] == loop and r["trained_task"] == task]
+        steps = np.array([0] + [r["step_in_task"] for r in recs], dtype=float)
+        # the evaluation just before the visit stands for its start (step 0)
+        before = [
+            r
+            for r in summary["evals"]
+            if r["step"] <= (recs[0]["step"] - recs[0]["step_in_task"] if recs else -1)
+        ]
+        start = before[-1]["success"][task] if before else 0.0
+        success = np.array([start] + [r["success"][task] for r in recs], dtype=float)
+        out.append((steps, success))
+    return out
+
+
+def compute_metrics(summary: dict[str, Any]) -> dict[str, Any]:
+    tasks = summary["tasks"]
+    stream = summary["stream"]
+    metrics: dict[str, Any] = {"loops": []}
+    square = len(stream["tasks"]) == len(tasks)
+    for loop, m in enumerate(summary["matrices"]):
+        arr = np.array(m, dtype=float)
+        entry: dict[str, Any] = {"loop": loop + 1}
+        if square and np.isfinite(arr).all():
+            entry.update(lifelong_metrics(SuccessMatrix.from_array(arr, tasks=tasks)).to_dict())
+        entry["final_average_success"] = float(np.nanmean(arr[:, -1])) if arr.size else None
+        metrics["loops"].append(entry)
+    if stream["loops"] > 1:
+        improvement: dict[str, dict[str, float]] = {}
+        for task in tasks:
+            curves = loop_curves(summary, task)
+            pairs = {}
+            for i in range(len(curves)):
+                for j in range(i + 1, len(curves)):
+                    (si, pi), (sj, pj) = curves[i], curves[j]
+                    if len(si) == len(sj) and np.array_equal(si, sj):
+                        f = fewshot_improvement(si, pi, pj, stream["steps_per_task"])
+                        pairs[f"{i + 1}->{j + 1}"] = float(f)
+            improvement[task] = pairs
+        metrics["fewshot_improvement"] = improvement
+    evals = summary["evals"]
+    if evals:
+        metrics["final_success"] = evals[-1]["success"]
+        metrics["final_average_success"] = float(np.mean(list(evals[-1]["success"].values())))
+    metrics["train_seconds"] = summary["train_seconds"]
+    metrics["eval_seconds"] = summary["eval_seconds"]
+    total = summary["train_seconds"]
+    metrics["env_steps_per_s"] = summary["global_step"] / total if total > 0 else None
+    return metrics
+
+
+def write_results(path: Path, summary: dict[str, Any]) -> dict[str, Any]:
+    from legion.train.rundir import write_json
+
+    tasks = summary["tasks"]
+    stream_tasks = summary["stream"]["tasks"]
+    for loop, m in enumerate(summary["matrices"]):
+        with open(path / _matrix_name(loop), "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["task"] + list(stream_tasks))
+            for t, row in zip(tasks, m):
+                w.writerow([t] + ["" if not np.isfinite(v) else f"{v:.4f}" for v in row])
+    with open(path / "curves.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["step", "loop", "trained_task", "step_in_task", "average"] + tasks)
+        for r in summary["evals"]:
+            vals = [r["success"][t] for t in tasks]
+            w.writerow(
+                [r["step"], r["loop"], r["trained_task"], r["step_in_task"], f"{np.mean(vals):.4f}"]
+                + [f"{v:.4f}" for v in vals]
+            )
+    header = summary["data_ratio_header"]
+    with open(path / "data_ratio.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(summary["data_ratio"])
+    metrics = compute_metrics(summary)
+    write_json(path / "metrics.json", metrics)
+    config = json.loads((path / "config.json").read_text())
+    full = {"config": config, "metrics": metrics} | {
+        k: v for k, v in summary.items() if k not in ("data_ratio",)
+    }
+    full["data_ratio"] = {"header": header, "rows": summary["data_ratio"]}
+    write_json(path / "summary.json", full)
+    (path / "report.md").write_text(render_report(config, summary, metrics))
+    return full
+
+
+def render_report(config: dict[str, Any], summary: dict[str, Any], metrics: dict) -> str:
+    cfg = config["config"]
+    tasks = summary["tasks"]
+    lines = [
+        f"# Run report: {cfg['agent']} on {summary['stream']['name']}",
+        "",
+        f"- stream: {' → '.join(summary['stream']['tasks'])}"
+        f" × {summary['stream']['loops']} loop(s), {cfg['steps_per_task']:,} steps per task",
+        f"- seed {cfg['seed']}, layouts `{cfg['layout_mode']}`, observation `{cfg['obs_layout']}`",
+        f"- SAC {cfg['sac']['layers']}×{cfg['sac']['hidden']} ({cfg['sac']['style']}), "
+        f"batch {cfg['sac']['batch_size']}, replay `{cfg['replay']['policy']}`",
+        f"- {summary['global_step']:,} env steps, {summary['updates']:,} updates, "
+        f"training {summary['train_seconds']:.0f} s (evaluation {summary['eval_seconds']:.0f} s)",
+        "",
+    ]
+    for loop, m in enumerate(summary["matrices"]):
+        entry = metrics["loops"][loop]
+        lines += [
+            f"## Success matrix{'' if len(summary['matrices']) == 1 else f', loop {loop + 1}'}",
+            "",
+            "Row: evaluated task; column: after training on that task.",
+            "",
+        ]
+        cols = summary["stream"]["tasks"]
+        has_ff = "forgetting" in entry
+        head = ["evaluation"] + list(cols) + (["forgetting", "forward transfer"] if has_ff else [])
+        lines.append("| " + " | ".join(head) + " |")
+        lines.append("|" + "---|" * len(head))
+
+        def fmt(v):
+            return "NA" if v is None or not np.isfinite(v) else f"{v:.2f}"
+
+        for i, t in enumerate(tasks):
+            row = [t] + [fmt(v) for v in m[i]]
+            if has_ff:
+                row += [fmt(entry["forgetting"][i]), fmt(entry["forward_transfer"][i])]
+            lines.append("| " + " | ".join(row) + " |")
+        avg = ["Average"] + [fmt(v) for v in np.nanmean(np.array(m, float), axis=0)]
+        if has_ff:
+            avg += [fmt(entry["mean_forgetting"]), fmt(entry["mean_forward_transfer"])]
+        lines.append("| " + " | ".join(avg) + " |")
+        lines.append("")
+    if "fewshot_improvement" in metrics:
+        lines += ["## Few-shot improvement (eq. (4))", ""]
+        for task, pairs in metrics["fewshot_improvement"].items():
+            txt = ", ".join(f"{k}: {100 * v:+.2f} %" for k, v in pairs.items())
+            lines.append(f"- {task}: {txt}")
+        lines.append("")
+    return "\n".join(lines)
