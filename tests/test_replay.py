@@ -573,7 +573,10 @@ def test_bad_files_raise_legion_errors(tmp_path):
         "bad_version.npz": (lambda m, a: m.update(version=99), "version"),
         "bad_rng.npz": (lambda m, a: m.update(rng={"bit_generator": "nope"}), "random"),
         "no_ratio.npz": (lambda m, a: a.pop("ratio_counts"), "ratio_counts"),
-        "bad_meta.npz": (lambda m, a: m.pop("n_added"), "invalid"),
+        "bad_meta.npz": (lambda m, a: m.pop("policy_state"), "invalid"),
+        "bad_count.npz": (lambda m, a: m.update(n_added="many"), "n_added"),
+        "bad_samples.npz": (lambda m, a: m["ratio"].update(n_samples=-1), "n_samples"),
+        "bad_seen.npz": (lambda m, a: m["policy_state"]["placement"].update(seen=3), "seen"),
     }
     for name, (change, problem) in cases.items():
         path = tampered(name, change)
@@ -588,9 +591,24 @@ def test_bad_files_raise_legion_errors(tmp_path):
     target = Reservoir(OBS, 50, seed=1)
     exercise(target)
     before = stored(target)
-    with pytest.raises(LegionError):
-        target.load(tampered("late.npz", lambda m, a: a["order"].__setitem__(0, a["order"][1])))
-    assert stored(target) == before
+    for name, change in {
+        "late_order.npz": lambda m, a: a["order"].__setitem__(0, a["order"][1]),
+        "late_count.npz": lambda m, a: m.update(n_added=None),
+        "late_state.npz": lambda m, a: m["policy_state"]["placement"].update(seen="x"),
+    }.items():
+        with pytest.raises(LegionError, match=name):
+            target.load(tampered(name, change))
+        assert stored(target) == before and target.n_added == 130
+    fifo = FIFO(OBS, 50, capacity_tasks=2)
+    exercise(fifo)
+    path = fifo.save(tmp_path / "fifo.npz")
+    state = np.load(path)
+    meta = json.loads(str(state["__meta__"]))
+    meta["policy_state"]["recent"] = [0, 1, 3]
+    arrays = {k: state[k] for k in state.files if k != "__meta__"}
+    np.savez(tmp_path / "fifo_bad.npz", **arrays, __meta__=np.array(json.dumps(meta)))
+    with pytest.raises(LegionError, match="recent"):
+        fifo.load(tmp_path / "fifo_bad.npz")
 
 
 # ------------------------------------------------------------------ factory, config

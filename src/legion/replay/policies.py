@@ -34,6 +34,7 @@ from legion.replay.storage import (
     ReplayBuffer,
     ReservoirR,
     Ring,
+    _is_count,
     read_state,
 )
 
@@ -245,12 +246,21 @@ class FIFO(ReplayBuffer):
     def _extra_state(self) -> dict[str, Any]:
         return {**super()._extra_state(), "recent": list(self._recent)}
 
+    def _check_extra_state(
+        self, state: dict[str, Any], task_ids: list[int], high_water: int
+    ) -> str | None:
+        recent = state.get("recent")
+        if not isinstance(recent, list) or not all(_is_count(t) for t in recent):
+            return "policy_state.recent must be a list of task ids"
+        if len(set(recent)) != len(recent) or not set(recent) <= set(task_ids):
+            return "policy_state.recent must hold distinct known task ids"
+        if self.capacity_tasks is not None and len(recent) > self.capacity_tasks:
+            return f"policy_state.recent holds more than {self.capacity_tasks} tasks"
+        return super()._check_extra_state(state, task_ids, high_water)
+
     def _load_extra_state(self, state: dict[str, Any]) -> None:
         super()._load_extra_state(state)
-        recent = [int(t) for t in state["recent"]]
-        if any(t not in self._rank for t in recent):
-            raise LegionError("fifo state: recent tasks are not among the task ids")
-        self._recent = recent
+        self._recent = [int(t) for t in state["recent"]]
 
 
 def _check_fraction(max_task_fraction: float | None) -> float:
@@ -350,6 +360,13 @@ class Balanced(ReplayBuffer):
 
     def _extra_state(self) -> dict[str, Any]:
         return {**super()._extra_state(), "rotation": self._rotation}
+
+    def _check_extra_state(
+        self, state: dict[str, Any], task_ids: list[int], high_water: int
+    ) -> str | None:
+        if not _is_count(state.get("rotation")):
+            return "policy_state.rotation must be a non-negative integer"
+        return super()._check_extra_state(state, task_ids, high_water)
 
     def _load_extra_state(self, state: dict[str, Any]) -> None:
         super()._load_extra_state(state)

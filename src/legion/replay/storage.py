@@ -129,6 +129,10 @@ def _int(value: Any, name: str) -> int:
     return int(value)
 
 
+def _is_count(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
 def _positive(value: Any, name: str) -> int:
     v = _int(value, name)
     if v < 1:
@@ -158,6 +162,10 @@ class Placement:
 
     def state(self) -> dict[str, Any]:
         return {}
+
+    def check(self, state: dict[str, Any], high_water: int) -> str | None:
+        """What is inconsistent in a saved :meth:`state` (given the slots written), or None."""
+        return None
 
     def load(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state`."""
@@ -199,6 +207,9 @@ class AppendOnly(Placement):
     def state(self) -> dict[str, Any]:
         return {"next": self.next}
 
+    def check(self, state: dict[str, Any], high_water: int) -> str | None:
+        return None if state["next"] == high_water else "placement.next != high_water"
+
     def load(self, state: dict[str, Any]) -> None:
         self.next = int(state["next"])
 
@@ -230,6 +241,12 @@ class Ring(Placement):
 
     def state(self) -> dict[str, Any]:
         return {"head": self.head}
+
+    def check(self, state: dict[str, Any], high_water: int) -> str | None:
+        head = state["head"]
+        if head >= self.capacity or (high_water < self.capacity and head != high_water):
+            return "placement.head is inconsistent with the slots written"
+        return None
 
     def load(self, state: dict[str, Any]) -> None:
         self.head = int(state["head"])
@@ -277,6 +294,11 @@ class ReservoirR(Placement):
 
     def state(self) -> dict[str, Any]:
         return {"seen": self.seen}
+
+    def check(self, state: dict[str, Any], high_water: int) -> str | None:
+        if min(state["seen"], self.capacity) != high_water:
+            return "placement.seen is inconsistent with the slots written"
+        return None
 
     def load(self, state: dict[str, Any]) -> None:
         self.seen = int(state["seen"])
@@ -622,7 +644,7 @@ class ReplayBuffer:
             if record:
                 counts_by_rank = np.zeros(index.n_blocks, np.int64)
                 counts_by_rank[ranks] = quotas
-        batch = self._gather(index.order[pos], out)
+        batch = self._gather(np.take(index.order, pos), out)
         if record:
             self._ratio.observe(counts_by_rank, self._n_added)
         return batch
@@ -649,17 +671,18 @@ class ReplayBuffer:
             u = self.rng.choice(available, size=n, replace=False)
         # Without ``tasks`` all blocks with data are contiguous from position 0.
         pos = u if tasks is None else index.union_positions(ranks, u)
-        return self._gather(index.order[pos], None)
+        return self._gather(np.take(index.order, pos), None)
 
     def _gather(self, slots: np.ndarray, out: Batch | None) -> Batch:
+        # np.take gathers rows about three times faster than fancy indexing.
         if out is None:
             return Batch(
-                obs=self._obs[slots],
-                action=self._action[slots],
-                reward=self._reward[slots],
-                next_obs=self._next_obs[slots],
-                terminal=self._terminal[slots],
-                task=self._task[slots],
+                obs=np.take(self._obs, slots, axis=0),
+                action=np.take(self._action, slots, axis=0),
+                reward=np.take(self._reward, slots),
+                next_obs=np.take(self._next_obs, slots, axis=0),
+                terminal=np.take(self._terminal, slots),
+                task=np.take(self._task, slots),
             )
         if len(out) != slots.shape[0]:
             raise LegionError(f"out holds {len(out)} rows, the batch has {slots.shape[0]}")
@@ -692,8 +715,20 @@ class ReplayBuffer:
         """Policy counters (JSON-safe)."""
         return {"placement": self._placement.state()}
 
+    def _check_extra_state(
+        self, state: dict[str, Any], task_ids: list[int], high_water: int
+    ) -> str | None:
+        """What is wrong with a saved :meth:`_extra_state`, or ``None``."""
+        placement = state.get("placement")
+        expected = set(self._placement.state())
+        if not isinstance(placement, dict) or set(placement) != expected:
+            return f"policy_state.placement must have the keys {sorted(expected)}"
+        if not all(_is_count(v) for v in placement.values()):
+            return "policy_state.placement values must be non-negative integers"
+        return self._placement.check(placement, high_water)
+
     def _load_extra_state(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`_extra_state`."""
+        """Restore :meth:`_extra_state` (already checked by :meth:`_check_extra_state`)."""
         self._placement.load(state["placement"])
 
     def state_dict(self) -> dict[str, Any]:
@@ -807,7 +842,18 @@ class ReplayBuffer:
         k = len(ids)
         if [int(t) for t in ratio_meta["task_ids"]] != ids:
             raise bad("data-ratio columns do not match task_ids")
-        n_rec = int(ratio_meta["n_records"])
+        scalars = {
+            "n_added": meta.get("n_added"),
+            "ratio.n_records": ratio_meta.get("n_records"),
+            "ratio.n_samples": ratio_meta.get("n_samples"),
+            "ratio.window_samples": ratio_meta.get("window_samples"),
+        }
+        for name, value in scalars.items():
+            if not _is_count(value):
+                raise bad(f"{name} must be a non-negative integer, got {value!r}")
+        if ratio_meta.get("record_every") != self.record_every:
+            raise bad("ratio.record_every does not match the buffer's record_every")
+        n_rec = ratio_meta["n_records"]
         for name, shape in (
             ("ratio_steps", (n_rec,)),
             ("ratio_updates", (n_rec,)),
@@ -816,6 +862,12 @@ class ReplayBuffer:
         ):
             if name not in arrays or np.asarray(arrays[name]).shape != shape:
                 raise bad(f"array {name!r} missing or not of shape {shape}")
+        policy_state = meta["policy_state"]
+        if not isinstance(policy_state, dict):
+            raise bad("policy_state must be a JSON object")
+        problem = self._check_extra_state(policy_state, ids, hw)
+        if problem:
+            raise bad(problem)
         rng = np.random.default_rng()
         try:
             rng.bit_generator.state = meta["rng"]
@@ -844,7 +896,7 @@ class ReplayBuffer:
         self._n_added = int(meta["n_added"])
         self._ratio.load(ratio_meta, arrays)
         self.rng = rng
-        self._load_extra_state(dict(meta["policy_state"]))
+        self._load_extra_state(dict(policy_state))
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the buffer to one ``.npz`` file (arrays plus a JSON string, no pickle).
