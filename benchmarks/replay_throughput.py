@@ -89,7 +89,7 @@ def rate(fn, n: int) -> float:
 
 def throughput_section(stored: int, n_add: int, n_sample: int) -> None:
     rng = np.random.default_rng(1)
-    one = chunk(rng, n_add)
+    obs, action, reward, next_obs, terminal = chunk(rng, n_add)
     many = chunk(rng, 512)
     policies = [
         ("perfect-memory", {}),
@@ -111,7 +111,6 @@ def throughput_section(stored: int, n_add: int, n_sample: int) -> None:
         buf = make_buffer(name, OBS_DIM, capacity, seed=0, **extra)
         fill_s = fill(buf, stored, np.random.default_rng(2))
         # New data of the newest task: the usual case in a lifelong stream.
-        obs, action, reward, next_obs, terminal = one
         i = iter(range(n_add))
 
         def add_one(buf=buf, i=i):

@@ -656,3 +656,19 @@ def test_import_pulls_in_neither_torch_nor_other_subpackages():
         "assert not extra, extra\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+@pytest.mark.parametrize("name", ["fifo", "reservoir", "balanced-fifo"])
+def test_large_overwrites_rebuild_a_consistent_index(name):
+    """Batches that move thousands of slots between tasks take the bulk-rebuild path."""
+    buf = make_all(capacity=3000)[name]
+    fill_batch(buf, range(3000), 0)
+    fill_batch(buf, range(3000, 6000), np.repeat([1, 2], 1500))
+    fill_batch(buf, range(6000, 6003), [0, 2, 1])  # small interleaved batch: single moves
+    counts = buf.task_counts()
+    assert sum(counts.values()) == len(buf) == 3000
+    make_all(capacity=3000)[name].load_state_dict(buf.state_dict())  # validates the index
+    for task, n in counts.items():
+        batch = buf.sample_uniform(n, tasks=[task], replace=False)
+        assert set(batch.task.tolist()) == {task}
+        assert {int(r) for r in batch.reward} == {r for r, t in stored(buf).items() if t == task}
