@@ -21,15 +21,26 @@ from legion.knowledge.suffstats import (
     merge_entropy_loss,
     summarize,
 )
-from legion.knowledge.vb import Candidate, Fitting, global_step, kmeans_pp_labels, local_step
+from legion.knowledge.vb import (
+    Candidate,
+    Fitting,
+    Globals,
+    global_step,
+    kmeans_pp_labels,
+    local_step,
+)
 
 if TYPE_CHECKING:
     from collections.abc import Hashable
 
 #: Laps of the small mixture fitted to the targeted points of a birth.
 FRESH_LAPS = 8
-#: Restricted local/global refinements of a birth proposal before its exact evaluation.
-BIRTH_REFINE = 3
+#: Restricted local/global refinements of a birth proposal before its exact evaluation
+#: (fewer when the proposal's ELBO settles earlier).
+BIRTH_REFINE = 10
+#: Laps during which components born by a birth cannot be merged, so that the sweeps can
+#: separate them from their neighbours before a merge is judged.
+MERGE_PROTECT_LAPS = 2
 #: A component whose targeted mass leaves it, keeping < this fraction, hands its index over.
 HANDOVER_FRACTION = 0.1
 #: Components whose mass changed less than this fraction since a rejected birth are skipped.
@@ -162,21 +173,12 @@ def propose_birth(fit: Fitting, rows: np.ndarray, target: int | None) -> bool:
     if fresh is None:
         return False
     K, F = fit.n_components, fresh.n_components
-    total = fit.total()
-    Xr = fit.X[rows]
-    X2r = None if fit.X2 is None else fit.X2[rows]
-    R_old = np.zeros((n, K + F))
-    R_old[:, :K] = fit.R[rows]
-    # The summaries without the targeted points; they are then reassigned among the old
-    # components (as they stand without them) and the fresh ones.
-    base = total.pad(K + F)
-    base = SuffStats(
-        N=base.N - R_old.sum(0),
-        Sx=base.Sx - R_old.T @ Xr,
-        Sxx=base.Sxx - fit.obs.second_moment(Xr, R_old),
-        entropy=base.entropy - assignment_entropy(R_old),
-        n_points=base.n_points,
-    )
+    total = fit.total().pad(K + F)
+    R_full = np.zeros((fit.R.shape[0], K + F))
+    R_full[:, :K] = fit.R
+    # The summaries without the targeted points; the points are then reassigned among the
+    # old components (as they stand without them) and the fresh ones.
+    base = _without(fit, total, rows, R_full[rows])
     start = SuffStats(
         N=np.maximum(base.N, 0.0) + np.concatenate([np.zeros(K), fresh.N]),
         Sx=base.Sx + np.concatenate([np.zeros((K, *fresh.Sx.shape[1:])), fresh.Sx]),
@@ -184,29 +186,42 @@ def propose_birth(fit: Fitting, rows: np.ndarray, target: int | None) -> bool:
         entropy=0.0,
         n_points=0,
     )
-    g = fit.global_from(start, sorted_rank(start.N))
-    rank = np.concatenate([fit.g.sticks.rank, K + np.arange(F)])
-    value = -np.inf
-    R_new = R_old
-    for _ in range(BIRTH_REFINE):
-        R_new, H = local_step(fit.obs, g, Xr, X2r)
-        st = summarize(Xr, R_new, fit.obs.second_moment, entropy=H)
-        cand_total = base + SuffStats(
-            N=st.N, Sx=st.Sx, Sxx=st.Sxx, entropy=st.entropy, n_points=0, pair_h=None
-        )
-        g, value = fit.best_global(cand_total, rank)
-        rank = g.sticks.rank
+    g0 = fit.global_from(start, sorted_rank(start.N))
+    rank0 = np.concatenate([fit.g.sticks.rank, K + np.arange(F)])
+    Xr = fit.X[rows]
+    X2r = None if fit.X2 is None else fit.X2[rows]
+    # Variant "keep": the targeted points may return to their old component.
+    value, R_new, rank = _refine(fit, g0, Xr, X2r, base, rank0, exclude=None)
+    updates = [(rows, R_new)]
+    if target is not None:
+        # Variant "replace": the fresh components take over the target's present points,
+        # and the other points' small share of the target is spread over their other
+        # components (a valid, cheap reassignment), so that the target keeps only its
+        # mass from absent batches and does not linger as a broad component.
+        others = fit.present_rows()
+        others = others[~np.isin(others, rows)]
+        others = others[R_full[others, target] > 0]
+        R_o = R_full[others].copy()
+        R_o[:, target] = 0.0
+        R_o /= R_o.sum(1, keepdims=True)
+        base2 = _without(fit, base, others, R_full[others])
+        base2 = base2 + _summary(fit, others, R_o)
+        alt = _refine(fit, g0, Xr, X2r, base2, rank0, exclude=target)
+        if alt[0] > value:
+            value, R_new, rank = alt
+            updates = [(others, R_o), (rows, R_new)]
     if not value > fit.elbo_now + fit.margin():
         return False
-    R_full = np.zeros((fit.R.shape[0], K + F))
-    R_full[:, :K] = fit.R
-    R_full[rows] = R_new
+    mass_before = float(total.N[target]) if target is not None else 0.0
+    for r, resp in updates:
+        R_full[r] = resp
     frozen: dict[Hashable, SuffStats] = {k: st.pad(K + F) for k, st in fit.frozen.items()}
     ids = np.concatenate([fit.ids, fit.next_id + np.arange(F)])
-    mass_before = float(total.N[target]) if target is not None else 0.0
     cand = Candidate(R=R_full, frozen=frozen, ids=ids, rank=rank, kind="birth")
     if not fit.accept_if_better(cand):
         return False
+    for cid in fit.ids[K:]:
+        fit.born[int(cid)] = fit.lap
     fit.next_id += F
     if target is not None:
         fit.birth_memory.pop(int(fit.ids[target]), None)
@@ -217,6 +232,58 @@ def propose_birth(fit: Fitting, rows: np.ndarray, target: int | None) -> bool:
             perm[target], perm[heir] = heir, target
             fit.permute(perm)
     return True
+
+
+def _summary(fit: Fitting, rows: np.ndarray, R: np.ndarray) -> SuffStats:
+    """Summary of present points ``rows`` with responsibilities ``R`` (no point count)."""
+    st = fit.summarize_rows(rows, R, entropy=fit.weight * assignment_entropy(R))
+    return SuffStats(N=st.N, Sx=st.Sx, Sxx=st.Sxx, entropy=st.entropy, n_points=0)
+
+
+def _without(fit: Fitting, total: SuffStats, rows: np.ndarray, R: np.ndarray) -> SuffStats:
+    """``total`` minus the contribution of present points ``rows`` with responsibilities R."""
+    st = _summary(fit, rows, R)
+    return SuffStats(
+        N=total.N - st.N,
+        Sx=total.Sx - st.Sx,
+        Sxx=total.Sxx - st.Sxx,
+        entropy=total.entropy - st.entropy,
+        n_points=total.n_points,
+    )
+
+
+def _refine(
+    fit: Fitting,
+    g: Globals,
+    Xr: np.ndarray,
+    X2r: np.ndarray | None,
+    base: SuffStats,
+    rank: np.ndarray,
+    exclude: int | None,
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """Alternate local steps restricted to the targeted points with global steps on the
+    whole-data summary ``base`` + their summary; returns (ELBO, their responsibilities,
+    stick order). ``exclude`` is a component the points may not be assigned to."""
+    value = -np.inf
+    R_new = np.zeros((Xr.shape[0], g.n_components))
+    settle = fit.cfg.tol * max(1, Xr.shape[0])
+    for _ in range(BIRTH_REFINE):
+        if exclude is not None:
+            elog_pi = g.elog_pi.copy()
+            elog_pi[exclude] = -1e30
+            g = Globals(post=g.post, sticks=g.sticks, elog_pi=elog_pi)
+        R_new, H = local_step(fit.obs, g, Xr, X2r)
+        st = summarize(Xr, R_new, fit.obs.second_moment, entropy=H)
+        cand_total = base + SuffStats(
+            N=st.N, Sx=st.Sx, Sxx=st.Sxx, entropy=st.entropy, n_points=0, pair_h=None
+        )
+        g, new_value = fit.best_global(cand_total, rank)
+        rank = g.sticks.rank
+        done = abs(new_value - value) < settle
+        value = new_value
+        if done:
+            break
+    return value, R_new, rank
 
 
 # ---------------------------------------------------------------------------- merges
@@ -264,7 +331,9 @@ def try_merges(fit: Fitting) -> int:
                 continue
             i, j = int(iu[p]), int(ju[p])
             pair_id = (int(fit.ids[i]), int(fit.ids[j]))
-            if pair_id in rejected:
+            if pair_id in rejected or any(
+                fit.lap - fit.born.get(c, -MERGE_PROTECT_LAPS) < MERGE_PROTECT_LAPS for c in pair_id
+            ):
                 continue
             tried += 1
             # The state is at the global optimum, so the merged ELBO is the current one plus

@@ -190,6 +190,8 @@ class Fitting:
         self.rng = rng
         self.birth_memory = dict(birth_memory or {})
         self.weight = float(weight)
+        #: Lap in which each component (by id) was born in this call.
+        self.born: dict[int, int] = {}
         self.R = np.zeros((X.shape[0], g.n_components))
         self.visited = [False] * len(batches)
         self.batch_stats: list[SuffStats | None] = [None] * len(batches)
