@@ -261,6 +261,13 @@ class Learner:
                 action = self.rng.uniform(-1.0, 1.0, ACTION_DIM).astype(np.float32)
             else:
                 action = self.act(obs[None], tid, deterministic=False)[0]
+                if not np.isfinite(action).all():
+                    self._flush_stats()  # names the loss that went bad, if one did
+                    raise NonFiniteError(
+                        f"non-finite policy action at env step {self.pos.global_step + 1:,} "
+                        f"(task {visit.task!r}); the run stopped, its last checkpoint "
+                        f"({self._latest_name()}) is intact"
+                    )
             next_obs, reward, terminated, truncated, info = env.step(action)
             self.buffer.add(obs, action, reward, next_obs, terminated, visit.index)
             obs = next_obs

@@ -174,6 +174,8 @@ class RunFolder:
             from tqdm import tqdm
 
             tqdm.write(message, file=sys.stderr)
+        else:
+            print(message, file=sys.stderr, flush=True)
 
     def _append(self, name: str, row: list[Any]) -> None:
         with open(self.path / name, "a", newline="") as f:

@@ -1,0 +1,134 @@
+"""SAC: the batched ensemble, gradient isolation of its losses, temperatures, targets."""
+
+import math
+
+import pytest
+import torch
+from torch import nn
+
+from legion.agents.networks import EnsembleLayerNorm, EnsembleLinear, EnsembleMLP
+from legion.agents.sac import SAC, SACConfig
+
+
+def batch(n=32, obs_dim=12, n_tasks=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return dict(
+        obs=torch.randn(n, obs_dim, generator=g),
+        action=torch.rand(n, 4, generator=g) * 2 - 1,
+        reward=torch.randn(n, generator=g),
+        next_obs=torch.randn(n, obs_dim, generator=g),
+        terminal=torch.zeros(n),
+        task_id=torch.randint(0, n_tasks, (n,), generator=g),
+    )
+
+
+@pytest.mark.parametrize("style", ["relu", "paper"])
+def test_ensemble_equals_a_loop_of_separate_networks(style):
+    torch.manual_seed(0)
+    ens = EnsembleMLP(10, 3, hidden=16, layers=3, ensemble=2, style=style)
+    x = torch.randn(5, 10)
+    out = ens(x)
+    assert out.shape == (2, 5, 3)
+    for e in range(2):
+        layers = []
+        for mod in ens.net:
+            if isinstance(mod, EnsembleLinear):
+                lin = nn.Linear(mod.weight.shape[1], mod.weight.shape[2])
+                lin.weight.data = mod.weight[e].T.clone()
+                lin.bias.data = mod.bias[e, 0].clone()
+                layers.append(lin)
+            elif isinstance(mod, EnsembleLayerNorm):
+                ln = nn.LayerNorm(mod.weight.shape[-1])
+                ln.weight.data = mod.weight[e, 0].clone()
+                ln.bias.data = mod.bias[e, 0].clone()
+                layers.append(ln)
+            else:
+                layers.append(mod)
+        torch.testing.assert_close(nn.Sequential(*layers)(x), out[e], rtol=1e-5, atol=1e-6)
+
+
+def grads_of(sac, loss):
+    sac.optimizer.zero_grad(set_to_none=True)
+    loss.backward(retain_graph=True)
+    return {
+        name: any(p.grad is not None and p.grad.abs().sum() > 0 for p in params)
+        for name, params in sac.parameter_groups().items()
+    }
+
+
+def test_each_loss_only_reaches_its_own_parameters():
+    torch.manual_seed(0)
+    sac = SAC(12, 4, 0, 2, SACConfig(hidden=32))
+    losses = sac.losses(**batch())
+    assert grads_of(sac, losses["critic_loss"]) == {"actor": False, "critic": True, "alpha": False}
+    assert grads_of(sac, losses["actor_loss"]) == {"actor": True, "critic": False, "alpha": False}
+    assert grads_of(sac, losses["alpha_loss"]) == {"actor": False, "critic": False, "alpha": True}
+
+
+def test_per_task_temperatures_are_independent():
+    torch.manual_seed(0)
+    sac = SAC(12, 4, 0, 3, SACConfig(hidden=32, alpha_init=0.5))
+    b = batch(n_tasks=1)  # every transition of task 0
+    for _ in range(20):
+        sac.update(**b)
+    log_alpha = sac.log_alpha.detach()
+    assert log_alpha[0] != pytest.approx(math.log(0.5))
+    init = torch.tensor(math.log(0.5)).item()  # as stored in float32
+    assert log_alpha[1].item() == log_alpha[2].item() == init
+
+
+def test_shared_temperature():
+    sac = SAC(12, 4, 0, 3, SACConfig(hidden=32, alpha_per_task=False))
+    assert sac.log_alpha.shape == (1,)
+    sac.update(**batch(n_tasks=3))
+
+
+def test_target_update_is_polyak_average():
+    torch.manual_seed(0)
+    sac = SAC(12, 4, 0, 1, SACConfig(hidden=16, tau=0.1))
+    before = [p.clone() for p in sac.critic_target.parameters()]
+    with torch.no_grad():
+        for p in sac.critic.parameters():
+            p.add_(1.0)
+    sac.update_targets()
+    for b, t, p in zip(before, sac.critic_target.parameters(), sac.critic.parameters()):
+        torch.testing.assert_close(t, b + 0.1 * (p - b))
+
+
+def test_update_returns_finite_statistics_without_host_sync():
+    sac = SAC(12, 4, 5, 2, SACConfig(hidden=32))
+    b = batch()
+    ctx = torch.randn(32, 5)
+    stats = sac.update(**b, context=ctx, next_context=ctx)
+    assert stats.shape == (7,) and torch.isfinite(stats).all()
+
+
+def test_actions_are_squashed_and_deterministic_mode_is_repeatable():
+    sac = SAC(12, 4, 0, 1, SACConfig(hidden=32))
+    obs = torch.randn(64, 12) * 10
+    a = sac.act(obs, None, deterministic=False)
+    assert a.shape == (64, 4) and a.abs().max() <= 1.0
+    torch.testing.assert_close(sac.act(obs, None, True), sac.act(obs, None, True))
+
+
+def test_log_prob_matches_torch_distributions():
+    torch.manual_seed(0)
+    sac = SAC(12, 4, 0, 1, SACConfig(hidden=32))
+    x = torch.randn(16, 12)
+    torch.manual_seed(1)
+    a, logp = sac.sample_action(x)
+    mu, log_std = sac._dist(x)
+    base = torch.distributions.Normal(mu, log_std.exp())
+    dist = torch.distributions.TransformedDistribution(
+        base, [torch.distributions.transforms.TanhTransform(cache_size=1)]
+    )
+    torch.testing.assert_close(
+        logp, dist.log_prob(a.clamp(-0.999999, 0.999999)).sum(-1), rtol=1e-3, atol=1e-3
+    )
+
+
+def test_bf16_autocast_runs():
+    sac = SAC(12, 4, 0, 1, SACConfig(hidden=32, bf16=True))
+    stats = sac.update(**batch(n_tasks=1))
+    assert torch.isfinite(stats).all()
+    assert sac.critic.net[0].weight.dtype == torch.float32  # master weights stay fp32

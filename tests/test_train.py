@@ -1,0 +1,301 @@
+"""The lifelong loop on real Meta-World: run folders, success matrix, resume, bad input."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from legion.agents.method import METHODS, Method
+from legion.errors import LegionError
+from legion.train.config import resolve_config
+from legion.train.lifelong import Learner, NonFiniteError
+
+#: A very small stream: two tasks, 600 steps each, tiny networks, one thread.
+TINY = [
+    "steps_per_task=600",
+    "warmup_steps=150",
+    "eval_every=300",
+    "checkpoint_every=300",
+    "log_every=150",
+    "threads=1",
+    "progress=false",
+    "tensorboard=false",
+    "sac.hidden=32",
+    "sac.batch_size=32",
+]
+
+
+def tiny(*extra):
+    return resolve_config("smoke", TINY + list(extra))
+
+
+def read_csv(path):
+    with open(path, newline="") as f:
+        return list(csv.reader(f))
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "smoke"
+    cfg = resolve_config("smoke", ["progress=false", "threads=1"])
+    summary = Learner(cfg, out).train()
+    return out, summary
+
+
+def test_smoke_run_writes_a_self_describing_folder(smoke_run):
+    out, _ = smoke_run
+    for name in [
+        "config.json",
+        "log.txt",
+        "train.csv",
+        "episodes.csv",
+        "eval.csv",
+        "curves.csv",
+        "success_matrix.csv",
+        "data_ratio.csv",
+        "metrics.json",
+        "summary.json",
+        "report.md",
+    ]:
+        assert (out / name).is_file(), name
+    config = json.loads((out / "config.json").read_text())
+    assert config["config"]["agent"] == "finetune"
+    assert config["stream"]["tasks"] == ["reach", "drawer-close"]
+    assert config["versions"]["metaworld"] == "3.1.1"
+    assert (out / "checkpoints" / "LATEST").is_file()
+    assert list((out / "tb").iterdir()), "TensorBoard event files"
+
+
+def test_success_matrix_has_documented_shape_and_range(smoke_run):
+    out, summary = smoke_run
+    rows = read_csv(out / "success_matrix.csv")
+    assert rows[0] == ["task", "reach", "drawer-close"]
+    assert [r[0] for r in rows[1:]] == ["reach", "drawer-close"]
+    values = np.array([[float(v) for v in r[1:]] for r in rows[1:]])
+    assert values.shape == (2, 2)
+    assert ((values >= 0) & (values <= 1)).all()
+    # the matrix is the end-of-task evaluations
+    ends = [e for e in summary["evals"] if e["end_of_task"]]
+    assert [e["step"] for e in ends] == [1500, 3000]
+    assert values[0, 1] == pytest.approx(ends[1]["success"]["reach"], abs=1e-4)
+
+
+def test_curves_cover_every_task_at_every_evaluation(smoke_run):
+    out, _ = smoke_run
+    rows = read_csv(out / "eval.csv")[1:]
+    steps = sorted({int(r[0]) for r in rows})
+    assert steps == [750, 1500, 2250, 3000]
+    assert len(rows) == 2 * len(steps)
+    ratio = read_csv(out / "data_ratio.csv")
+    shares = np.array([[float(v) for v in r[2:]] for r in ratio[1:]])
+    np.testing.assert_allclose(shares.sum(1), 1.0)
+
+
+def test_metrics_json_matches_the_metrics_module(smoke_run):
+    from legion.metrics import SuccessMatrix, lifelong_metrics
+
+    out, _ = smoke_run
+    m = json.loads((out / "metrics.json").read_text())["loops"][0]
+    ref = lifelong_metrics(SuccessMatrix.from_csv(out / "success_matrix.csv"))
+    assert m["mean_forgetting"] == pytest.approx(ref.mean_forgetting, abs=1e-4)
+
+
+class Recorder(Method):
+    name = "test-recorder"
+    reset_optimizer = True
+
+    def setup(self, learner):
+        super().setup(learner)
+        self.events = []
+
+    def on_task_start(self, visit):
+        self.events.append(("start", visit.task, id(self.learner.sac.optimizer)))
+
+    def after_update(self, batch):
+        self.events.append(("update", None, id(self.learner.sac.optimizer)))
+
+
+class NoReset(Recorder):
+    name = "test-noreset"
+    reset_optimizer = False
+
+
+@pytest.mark.parametrize("method", [Recorder, NoReset])
+def test_optimizer_is_recreated_exactly_at_task_switches(tmp_path, method, monkeypatch):
+    monkeypatch.setitem(METHODS, method.name, method)
+    learner = Learner(tiny(f"agent={method.name}", "checkpoint_every=0"), tmp_path / "r")
+    learner.train()
+    events = learner.method.events
+    ids = [e[2] for e in events]
+    changes = [i for i in range(1, len(ids)) if ids[i] != ids[i - 1]]
+    starts = [i for i, e in enumerate(events) if e[0] == "start"]
+    if method.reset_optimizer:
+        assert changes == starts[1:]  # a new optimiser at the second task's start, only
+    else:
+        assert changes == []
+
+
+class NaNAt(Method):
+    name = "test-nan"
+
+    def auxiliary_loss(self, batch):
+        if self.learner.pos.global_step >= 760:
+            return torch.tensor(float("nan"))
+        return None
+
+
+def test_nan_loss_stops_the_run_naming_step_task_and_tensor(tmp_path, monkeypatch):
+    monkeypatch.setitem(METHODS, NaNAt.name, NaNAt)
+    learner = Learner(tiny("agent=test-nan"), tmp_path / "r")
+    with pytest.raises(NonFiniteError) as err:
+        learner.train()
+    msg = str(err.value)
+    # the method's loss turns NaN at step 760 (the first update of task 2 is at step 751)
+    assert "non-finite aux_loss at env step 760" in msg
+    assert "task 'drawer-close'" in msg
+    assert "step-000000000600" in msg  # the last good checkpoint, named and intact
+    latest = (tmp_path / "r" / "checkpoints" / "LATEST").read_text().strip()
+    assert latest == "step-000000000600"
+
+
+def test_unknown_preset_and_key():
+    with pytest.raises(LegionError, match=r"unknown preset 'quik'; valid presets: paper, quick"):
+        resolve_config("quik")
+    with pytest.raises(
+        LegionError, match=r"unknown config key 'sac.batchsize' \(closest: sac.batch_size"
+    ):
+        resolve_config("smoke", ["sac.batchsize=3"])
+    with pytest.raises(LegionError, match=r"override seed='x': expected int"):
+        resolve_config("smoke", ["seed=x"])
+    with pytest.raises(LegionError, match=r"unknown agent 'ewk'"):
+        Learner(tiny("agent=ewk"), "/tmp/never-created")
+
+
+def test_new_run_refuses_to_overwrite(tmp_path):
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "config.json").write_text("{}")
+    with pytest.raises(LegionError, match="already holds a run"):
+        Learner(tiny(), tmp_path / "r")
+
+
+# ---------------------------------------------------------------------------- CLI and resume
+
+LEGION = [sys.executable, "-m", "legion.cli"]
+
+
+def cli(*args, env=None, check=True):
+    proc = subprocess.run(
+        LEGION + list(args),
+        capture_output=True,
+        text=True,
+        env={**os.environ, **(env or {})},
+    )
+    if check and proc.returncode != 0:
+        raise AssertionError(proc.stderr)
+    return proc
+
+
+def eval_rows(run):
+    return read_csv(run / "eval.csv")
+
+
+def train_rows(run):
+    """train.csv without its wall-clock column (steps_per_s)."""
+    return [r[:-1] for r in read_csv(run / "train.csv")]
+
+
+def train_args(out):
+    return ["train", "--preset", "smoke", "--out", str(out), *TINY]
+
+
+@pytest.fixture(scope="module")
+def reference_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "run"
+    cli(*train_args(out))
+    return out
+
+
+def test_resume_after_sigkill_mid_task_gives_identical_curves(tmp_path, reference_run):
+    out = tmp_path / "run"
+    proc = subprocess.Popen(LEGION + train_args(out), stderr=subprocess.PIPE, text=True)
+    # wait until the first checkpoint exists and training has moved past it
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        latest = out / "checkpoints" / "LATEST"
+        if latest.exists() and latest.read_text().strip() >= "step-000000000600":
+            break
+        time.sleep(0.05)
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    cli("train", "--resume", str(out))
+    assert eval_rows(out) == eval_rows(reference_run)
+    assert train_rows(out) == train_rows(reference_run)
+    assert read_csv(out / "episodes.csv") == read_csv(reference_run / "episodes.csv")
+
+
+def test_resume_after_sigkill_mid_checkpoint_write(tmp_path, reference_run):
+    out = tmp_path / "run"
+    # die while writing the 3rd checkpoint (step 900, mid-task 2)
+    proc = cli(*train_args(out), env={"LEGION_CRASH_IN_CHECKPOINT": "3"}, check=False)
+    assert proc.returncode == -signal.SIGKILL
+    assert (out / "checkpoints" / "LATEST").read_text().strip() == "step-000000000600"
+    assert list((out / "checkpoints").glob(".tmp-*")), "the half-written checkpoint is there"
+    cli("train", "--resume", str(out))
+    assert eval_rows(out) == eval_rows(reference_run)
+    assert train_rows(out) == train_rows(reference_run)
+
+
+def test_resume_errors(tmp_path, reference_run):
+    p = cli("train", "--resume", str(tmp_path), check=False)
+    assert p.returncode == 2 and "is not a run folder" in p.stderr
+    before = (reference_run / "config.json").read_text()
+    p = cli("train", "--resume", str(reference_run), "seed=5", check=False)
+    assert p.returncode == 2 and "cannot resume" in p.stderr and "seed is 0, asked 5" in p.stderr
+    assert (reference_run / "config.json").read_text() == before
+
+
+def test_corrupt_checkpoint_is_refused_and_left_alone(tmp_path, reference_run):
+    import shutil
+
+    out = tmp_path / "copy"
+    shutil.copytree(reference_run, out)
+    ckpt = out / "checkpoints" / (out / "checkpoints" / "LATEST").read_text().strip()
+    data = (ckpt / "model.pt").read_bytes()
+    (ckpt / "model.pt").write_bytes(data[:-10] + b"0123456789")
+    p = cli("train", "--resume", str(out), check=False)
+    assert p.returncode == 2
+    assert "is corrupt: model.pt does not match its recorded SHA-256" in p.stderr
+    assert (ckpt / "model.pt").read_bytes()[:-10] == data[:-10]
+
+
+def test_cli_unknown_key_lists_valid_keys():
+    p = cli("train", "--preset", "smoke", "stepz_per_task=5", check=False)
+    assert p.returncode == 2 and "unknown config key 'stepz_per_task'" in p.stderr
+    assert "valid keys:" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_list_agents():
+    p = cli("train", "--list-agents")
+    assert "finetune" in p.stdout
+
+
+def test_checkpoint_loads_without_executing_code(reference_run):
+    """The model file is tensors only: the safe loader accepts it."""
+    ckpt = (
+        reference_run
+        / "checkpoints"
+        / (reference_run / "checkpoints" / "LATEST").read_text().strip()
+    )
+    state = torch.load(ckpt / "model.pt", weights_only=True)
+    assert "sac" in state and "actor" in state["sac"]
+    assert Path(ckpt / "state.json").read_text().startswith("{")
