@@ -9,7 +9,7 @@ from every component spawn new ones (birth moves).
 from __future__ import annotations
 
 from collections.abc import Hashable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -75,7 +75,6 @@ class ModelState:
     ids: np.ndarray
     next_id: int
     memo: dict[Hashable, SuffStats]
-    birth_memory: dict[int, float] = field(default_factory=dict)
     n_calls: int = 0
 
 
@@ -217,7 +216,6 @@ class DPMM:
             ids=st.ids[keep],
             next_id=st.next_id,
             memo=memo,
-            birth_memory=dict(st.birth_memory),
             n_calls=st.n_calls,
         )
         return self
@@ -274,7 +272,6 @@ class DPMM:
             ids=state.ids,
             next_id=state.next_id,
             rng=rng,
-            birth_memory=state.birth_memory,
         )
         fit.run(cfg.max_laps, births=cfg.birth, merges=cfg.merge, deletes=cfg.delete)
         memo = fit.finish(key)
@@ -286,7 +283,6 @@ class DPMM:
             ids=fit.ids,
             next_id=fit.next_id,
             memo=memo,
-            birth_memory=fit.birth_memory,
             n_calls=calls + 1,
         )
         self.history_ = [

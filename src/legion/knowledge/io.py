@@ -67,7 +67,6 @@ def save_model(model: DPMM, path: str | Path) -> Path:
         "next_id": st.next_id,
         "n_calls": st.n_calls,
         "batches": batches,
-        "birth_memory": [[int(k), float(v)] for k, v in st.birth_memory.items()],
     }
     arrays["header"] = np.array(json.dumps(header))
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -147,7 +146,6 @@ def load_model(path: str | Path) -> DPMM:
                 ids=arrays["ids"],
                 next_id=int(header["next_id"]),
                 memo=memo,
-                birth_memory={int(k): float(v) for k, v in header["birth_memory"]},
                 n_calls=int(header["n_calls"]),
             )
         except (KeyError, ValueError, TypeError, np.linalg.LinAlgError) as err:

@@ -16,6 +16,7 @@ from scipy.special import chdtri
 
 from legion.knowledge.stick import compact_rank, elbo_alloc_optimal, sorted_rank
 from legion.knowledge.suffstats import (
+    NEGLIGIBLE,
     SuffStats,
     assignment_entropy,
     merge_entropy_loss,
@@ -197,10 +198,11 @@ def propose_birth(fit: Fitting, rows: np.ndarray, target: int | None) -> bool:
         # Variant "replace": the fresh components take over the target's present points,
         # and the other points' small share of the target is spread over their other
         # components (a valid, cheap reassignment), so that the target keeps only its
-        # mass from absent batches and does not linger as a broad component.
-        others = fit.present_rows()
-        others = others[~np.isin(others, rows)]
-        others = others[R_full[others, target] > 0]
+        # mass from absent batches and does not linger as a broad component. (Shares below
+        # NEGLIGIBLE stay where they are.)
+        mask = R_full[:, target] > NEGLIGIBLE
+        mask[rows] = False
+        others = np.flatnonzero(mask)
         R_o = R_full[others].copy()
         R_o[:, target] = 0.0
         R_o /= R_o.sum(1, keepdims=True)

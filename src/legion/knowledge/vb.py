@@ -172,7 +172,6 @@ class Fitting:
         ids: np.ndarray,
         next_id: int,
         rng: np.random.Generator,
-        birth_memory: dict[int, float] | None = None,
         weight: float = 1.0,
     ) -> None:
         self.obs = obs
@@ -188,7 +187,9 @@ class Fitting:
         self.ids = np.asarray(ids, dtype=np.int64).copy()
         self.next_id = int(next_id)
         self.rng = rng
-        self.birth_memory = dict(birth_memory or {})
+        #: Mass of each component (by id) when a birth on it was last rejected in this call;
+        #: it is retried only once its mass has changed (the data of a call are fixed).
+        self.birth_memory: dict[int, float] = {}
         self.weight = float(weight)
         #: Lap in which each component (by id) was born in this call.
         self.born: dict[int, int] = {}
