@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "legion.train.cli",
     "legion.metrics.cli",
     "legion.knowledge.cli",
+    "legion.deploy.cli",
 ]
 
 
