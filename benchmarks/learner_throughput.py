@@ -1,0 +1,181 @@
+"""Learner throughput: SAC updates/s, end-to-end env steps/s, and Stable-Baselines3's SAC.
+
+Prints, for the given network sizes and batch sizes, in one run on one machine:
+
+* the machine's measured matrix-multiply peak (fp32 and bf16, 2048² GEMM);
+* updates/s of LEGION's SAC update, fp32 and bf16 autocast, its FLOPs and the fraction of the
+  measured peak it reaches;
+* end-to-end env steps/s of the lifelong training loop at one update per env step;
+* the same loop in Stable-Baselines3 (``pip install stable-baselines3==2.9.2``; skipped with a
+  note when it is not installed) with the same network sizes and batch size.
+
+    python benchmarks/learner_throughput.py [--hidden 300 --layers 4] [--batches 128 512]
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import sys
+import tempfile
+import time
+import warnings
+
+import torch
+
+from legion.agents.sac import SAC, SACConfig
+
+
+def gemm_peak(dtype: torch.dtype, n: int = 2048, repeats: int = 5) -> float:
+    a = torch.randn(n, n).to(dtype)
+    b = torch.randn(n, n).to(dtype)
+    a @ b
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a @ b
+        times.append(time.perf_counter() - t0)
+    return 2 * n**3 / min(times) / 1e9
+
+
+def updates_per_s(cfg: SACConfig, seconds: float) -> float:
+    torch.manual_seed(0)
+    sac = SAC(12, 4, 0, 10, cfg)
+    b = cfg.batch_size
+    g = torch.Generator().manual_seed(0)
+    batch = dict(
+        obs=torch.randn(b, 12, generator=g),
+        action=torch.rand(b, 4, generator=g) * 2 - 1,
+        reward=torch.rand(b, generator=g) * 10,
+        next_obs=torch.randn(b, 12, generator=g),
+        terminal=torch.zeros(b),
+        task_id=torch.randint(0, 10, (b,), generator=g),
+    )
+    for _ in range(3):
+        sac.update(**batch)
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        sac.update(**batch)
+        n += 1
+    return n / (time.perf_counter() - t0)
+
+
+def legion_env_steps_per_s(cfg: SACConfig, steps: int) -> float:
+    from legion.train.config import resolve_config
+    from legion.train.lifelong import Learner
+
+    warm = max(cfg.batch_size, 200)
+    over = [
+        "stream=reach",
+        f"steps_per_task={warm + steps}",
+        f"warmup_steps={warm}",
+        f"eval_every={10 * (warm + steps)}",
+        "eval_episodes=1",
+        "checkpoint_every=0",
+        f"log_every={steps}",
+        "progress=false",
+        "tensorboard=false",
+        f"sac.hidden={cfg.hidden}",
+        f"sac.layers={cfg.layers}",
+        f"sac.style={cfg.style}",
+        f"sac.batch_size={cfg.batch_size}",
+        f"sac.bf16={cfg.bf16}",
+    ]
+    with tempfile.TemporaryDirectory() as d:
+        learner = Learner(resolve_config("smoke", over), f"{d}/run")
+        learner.run.log = lambda message: None  # quiet
+        t = {}
+        orig = learner._update
+
+        def timed_update():
+            if "start" not in t:
+                t["start"] = time.perf_counter()
+                t["step0"] = learner.pos.global_step
+            orig()
+            t["end"] = time.perf_counter()
+            t["step1"] = learner.pos.global_step
+
+        learner._update = timed_update
+        learner.train()
+    return (t["step1"] - t["step0"]) / (t["end"] - t["start"])
+
+
+def sb3_env_steps_per_s(cfg: SACConfig, steps: int) -> float | None:
+    try:
+        from stable_baselines3 import SAC as SB3SAC
+    except ImportError:
+        return None
+    from legion.tasks import TaskEnv
+
+    env = TaskEnv("reach", obs_layout="paper12", seed=0)
+    warm = max(cfg.batch_size, 200)
+    model = SB3SAC(
+        "MlpPolicy",
+        env,
+        batch_size=cfg.batch_size,
+        learning_starts=warm,
+        train_freq=1,
+        gradient_steps=1,
+        policy_kwargs={"net_arch": [cfg.hidden] * cfg.layers},
+        device="cpu",
+        seed=0,
+        verbose=0,
+    )
+    model.learn(total_timesteps=warm + 20)
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=steps, reset_num_timesteps=False)
+    return steps / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--hidden", type=int, default=300)
+    ap.add_argument("--layers", type=int, default=4)
+    ap.add_argument("--style", default="paper")
+    ap.add_argument("--batches", type=int, nargs="+", default=[128, 512])
+    ap.add_argument("--seconds", type=float, default=8.0, help="per update measurement")
+    ap.add_argument("--steps", type=int, default=600, help="env steps per end-to-end run")
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    warnings.simplefilter("ignore")
+    threads = torch.get_num_threads()
+    p32, p16 = gemm_peak(torch.float32), gemm_peak(torch.bfloat16)
+    print(f"threads {threads}; measured GEMM peak: fp32 {p32:.0f} GFLOP/s, bf16 {p16:.0f} GFLOP/s")
+    print()
+    head = (
+        f"{'batch':>6} {'precision':>9} {'updates/s':>10} {'GFLOP/upd':>10} {'GFLOP/s':>8} "
+        f"{'% peak':>7} {'LEGION env-steps/s':>19} {'SB3 env-steps/s':>16} {'ratio':>6}"
+    )
+    print(head)
+    for batch in args.batches:
+        for bf16 in (False, True):
+            cfg = SACConfig(
+                hidden=args.hidden,
+                layers=args.layers,
+                style=args.style,
+                batch_size=batch,
+                bf16=bf16,
+            )
+            ups = statistics.median(updates_per_s(cfg, args.seconds) for _ in range(args.repeats))
+            flops = SAC(12, 4, 0, 10, cfg).update_flops(batch) / 1e9
+            peak = p16 if bf16 else p32
+            e2e = statistics.median(
+                legion_env_steps_per_s(cfg, args.steps) for _ in range(args.repeats)
+            )
+            sb3 = None if bf16 else sb3_env_steps_per_s(cfg, args.steps)
+            sb3_txt = f"{sb3:16.1f}" if sb3 else f"{'-':>16}"
+            ratio = f"{e2e / sb3:6.2f}" if sb3 else f"{'-':>6}"
+            print(
+                f"{batch:>6} {'bf16' if bf16 else 'fp32':>9} {ups:>10.1f} {flops:>10.2f} "
+                f"{ups * flops:>8.0f} {100 * ups * flops / peak:>6.0f}% {e2e:>19.1f} "
+                f"{sb3_txt} {ratio}"
+            )
+    print()
+    print(f"networks: actor and twin critics {args.layers}x{args.hidden} ({args.style})")
+    print(f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}")
+    print("reproduce: python " + " ".join(sys.argv))
+
+
+if __name__ == "__main__":
+    main()
