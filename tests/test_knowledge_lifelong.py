@@ -149,7 +149,7 @@ def test_soft_kl_of_eq_11_with_the_fitted_components(centers: np.ndarray) -> Non
     mu = torch.tensor(task_latents(centers[1], 8, seed=50), requires_grad=True)
     var = torch.full_like(mu, 0.05**2, requires_grad=True)
     z = (mu + var.sqrt() * torch.randn_like(mu)).detach()
-    p = torch.as_tensor(model.predict_proba(z.numpy()))
+    p = torch.as_tensor(model.predict_proba(z))  # tensors are accepted as latents
     means, covs = model.component_tensors()
     loss = soft_kl(mu, var, p, means, covs)
     kl = model.kl_to_components(mu.detach().numpy(), var.detach().numpy())

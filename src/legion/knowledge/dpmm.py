@@ -30,7 +30,10 @@ BatchKey = str | int
 
 def as_latents(X: Any, *, dim: int | None = None, name: str = "latents") -> np.ndarray:
     """``X`` as a float64 array of shape (n_points, n_dims), or a :class:`LegionError` naming
-    the problem (wrong shape, no rows, the first non-finite entry, wrong dimension)."""
+    the problem (wrong shape, no rows, the first non-finite entry, wrong dimension).
+    Torch tensors (any device, with or without gradients) are accepted."""
+    if hasattr(X, "detach") and hasattr(X, "cpu"):
+        X = X.detach().cpu().double().numpy()
     try:
         arr = np.asarray(X, dtype=np.float64)
     except (TypeError, ValueError) as err:

@@ -35,7 +35,7 @@ if TYPE_CHECKING:
     from collections.abc import Hashable
 
 #: Laps of the small mixture fitted to the targeted points of a birth.
-FRESH_LAPS = 8
+FRESH_LAPS = 4
 #: Restricted local/global refinements of a birth proposal before its exact evaluation
 #: (fewer when the proposal's ELBO settles earlier).
 BIRTH_REFINE = 10
