@@ -238,6 +238,18 @@ def test_predict_proba_predict_and_component_parameters() -> None:
     assert len(model.component_ids_) == 3 and len(set(model.component_ids_)) == 3
 
 
+def test_fits_are_translation_invariant() -> None:
+    mx = mixture(4, 3, 150, separation=8.0, seed=8, sigma=0.01)
+    a = DPMM().fit(mx.X)
+    b = DPMM().fit(mx.X + 1000.0)
+    assert a.n_components == b.n_components == 4
+    np.testing.assert_array_equal(a.predict(mx.X), b.predict(mx.X + 1000.0))
+    np.testing.assert_allclose(b.means_ - 1000.0, a.means_, atol=1e-9)
+    # bnpy's prior mean 0 is available; far from the data it inflates the variances.
+    far = DPMM(prior_mean=0.0).fit(mx.X + 1000.0)
+    assert far.n_components < 4
+
+
 def test_tiny_inputs() -> None:
     assert DPMM().fit(np.zeros((1, 3))).n_components == 1
     model = DPMM(n_batches=8).fit(np.arange(5.0).reshape(-1, 1))

@@ -141,6 +141,7 @@ def test_normal_gamma_kl_matches_torch() -> None:
     np.testing.assert_allclose(DiagGaussian.kl(q, q), 0.0, atol=1e-10)
 
 
+@pytest.mark.filterwarnings("ignore:Singular sample detected")
 def test_normal_wishart_kl_matches_monte_carlo() -> None:
     rng = np.random.default_rng(5)
     d = 3
@@ -167,6 +168,7 @@ def test_normal_wishart_kl_matches_monte_carlo() -> None:
     assert abs(FullGaussian.kl(q, q)[0]) < 1e-10
 
 
+@pytest.mark.filterwarnings("ignore:Singular sample detected")
 @pytest.mark.parametrize("obs", [DiagGaussian, FullGaussian])
 def test_expected_loglik_matches_monte_carlo(obs) -> None:
     rng = np.random.default_rng(6)

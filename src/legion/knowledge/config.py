@@ -39,8 +39,11 @@ class DPMMConfig:
     """ν₀: degrees of freedom of the prior on precisions; ``None`` means D + 2 (bnpy's
     default), the smallest value for which the prior's expected covariance exists."""
 
-    prior_mean: float = 0.0
-    """m₀: every coordinate of the prior mean of the components."""
+    prior_mean: float | None = None
+    """m₀: every coordinate of the prior mean of the components; ``None`` means the mean of
+    the first data the model sees, which makes fits translation invariant (bnpy's default,
+    ``MMat='zero'``, is 0.0: with κ₀ tied to each component's precision, a prior mean far
+    from tight clusters inflates their variances)."""
 
     init_components: int = 1
     """Components of a fit from scratch before any move (k-means++ seeding when > 1; the

@@ -232,8 +232,10 @@ class DPMM:
         dim = X.shape[1]
         origin = X.mean(0)
         obs = self.obs
-        prior = obs.make_prior(dim, cfg.prior_mean, cfg.prior_kappa, cfg.nu0(dim), cfg.prior_scale)
-        prior = Prior(m0=prior.m0 - origin, kappa0=prior.kappa0, nu0=prior.nu0, scale=prior.scale)
+        prior = obs.make_prior(dim, 0.0, cfg.prior_kappa, cfg.nu0(dim), cfg.prior_scale)
+        # Internal coordinates are shifted by the origin: m₀ becomes m₀ − origin.
+        m0 = np.zeros(dim) if cfg.prior_mean is None else cfg.prior_mean - origin
+        prior = Prior(m0=m0, kappa0=prior.kappa0, nu0=prior.nu0, scale=prior.scale)
         Xc = X - origin
         k0 = min(cfg.init_components, X.shape[0])
         labels = kmeans_pp_labels(Xc, k0, rng) if k0 > 1 else np.zeros(X.shape[0], dtype=int)

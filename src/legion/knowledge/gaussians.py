@@ -234,7 +234,15 @@ class FullGaussian:
         d = xbar - prior.m0[None, :]
         shrink = (prior.kappa0 * N / kappa)[:, None, None] * d[:, :, None] * d[:, None, :]
         B = prior.scale[None] + scatter + shrink
-        return FullGaussian.from_params(m, kappa, nu, B)
+        try:
+            return FullGaussian.from_params(m, kappa, nu, B)
+        except np.linalg.LinAlgError:
+            # Round-off in the scatter (a difference of large sums) can leave B̂ slightly
+            # indefinite when B₀ is tiny: project the scatter onto the PSD cone.
+            w, V = np.linalg.eigh(scatter)
+            scatter = (V * np.maximum(w, 0.0)[:, None, :]) @ V.transpose(0, 2, 1)
+            B = prior.scale[None] + scatter + shrink
+            return FullGaussian.from_params(m, kappa, nu, B)
 
     @staticmethod
     def from_params(m: np.ndarray, kappa: np.ndarray, nu: np.ndarray, B: np.ndarray) -> Posterior:
