@@ -223,6 +223,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
     robot_spec = args.robot.strip()
     robot: Any
     task = args.task
+    sim_cfg = None
     if robot_spec == "sim" or robot_spec.startswith("sim:"):
         from legion.deploy.sim import SimRobot, parse_sim_target
 
@@ -232,39 +233,47 @@ def cmd_deploy(args: argparse.Namespace) -> int:
             sim_task = task or resolve_task(first, encoder=args.encoder)
             print(f"legion deploy: {first!r} → simulated task {sim_task}", file=sys.stderr)
         task = task or sim_task
-        cfg = _sim_config(sim_task, args)
-        calibration = load_calibration(args.calibration) if args.calibration else cfg.calibration()
-        shield = (
-            load_shield_config(args.shield, calibration.base_from_world)
-            if args.shield
-            else cfg.shield_config(max_tracking_error=SIM_TRACKING_ERROR)
-        )
-        robot = SimRobot(cfg)
+        sim_cfg = _sim_config(sim_task, args)
+        robot = SimRobot(sim_cfg)
     elif robot_spec.startswith("remote:"):
         from legion.deploy.bridge import RemoteRobot, load_token
 
         if not args.calibration or not args.shield:
             raise LegionError("a remote robot needs --calibration FILE and --shield FILE")
-        calibration = load_calibration(args.calibration)
-        shield = load_shield_config(args.shield, calibration.base_from_world)
         host, port = _parse_remote(robot_spec)
         robot = RemoteRobot(host, port, load_token(args.token_file))
     else:
         raise LegionError(f"unknown robot {robot_spec!r}: use sim, sim:TASK or remote:HOST:PORT")
 
-    if args.run_dir:
-        agent = load_frozen_agent(
-            args.run_dir, device=args.device, z_mode=args.z_mode, encoder=args.encoder
-        )
-        agent_name = str(args.run_dir)
-    else:
-        agent = make_agent(args.agent, task=task, seed=args.seed)
-        agent_name = args.agent + (f" ({task})" if args.agent == "expert" and task else "")
-
-    out = Path(args.out) if args.out else Path("runs/deploy") / time.strftime("%Y%m%d-%H%M%S")
-    log = DeploymentLog(out)
-    if robot_spec.startswith("sim") and not args.calibration:
-        calibration.save(out / "calibration.yaml")
+    # From here on a robot is connected: whatever goes wrong leaves it stopped.
+    try:
+        if args.calibration:
+            calibration = load_calibration(args.calibration)
+        else:
+            assert sim_cfg is not None
+            calibration = sim_cfg.calibration()
+        if args.shield:
+            shield = load_shield_config(args.shield, calibration.base_from_world)
+        else:
+            assert sim_cfg is not None
+            shield = sim_cfg.shield_config(max_tracking_error=SIM_TRACKING_ERROR)
+        if args.run_dir:
+            agent = load_frozen_agent(
+                args.run_dir, device=args.device, z_mode=args.z_mode, encoder=args.encoder
+            )
+            agent_name = str(args.run_dir)
+        else:
+            agent = make_agent(args.agent, task=task, seed=args.seed)
+            agent_name = args.agent + (f" ({task})" if args.agent == "expert" and task else "")
+        out = Path(args.out) if args.out else Path("runs/deploy") / time.strftime("%Y%m%d-%H%M%S")
+        log = DeploymentLog(out)
+        if sim_cfg is not None and not args.calibration:
+            calibration.save(out / "calibration.yaml")
+    except BaseException as err:
+        robot.stop(f"not starting: {err}")
+        if hasattr(robot, "close"):
+            robot.close()
+        raise
     estop = EmergencyStop(args.estop_file).watch()
     if threading.current_thread() is threading.main_thread() and hasattr(signal, "SIGUSR1"):
         signal.signal(
