@@ -396,7 +396,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
         import yaml
 
         shield = cfg.shield_dict(max_tracking_error=SIM_TRACKING_ERROR)
-        (d / "shield.yaml").write_text(yaml.safe_dump(shield, sort_keys=False), "utf-8")
+        text = yaml.safe_dump(shield, sort_keys=False, default_flow_style=None)
+        (d / "shield.yaml").write_text("# safety limits of the simulated lab\n" + text, "utf-8")
         print(f"wrote {d / 'calibration.yaml'} and {d / 'shield.yaml'}", file=sys.stderr)
     events = open(args.events, "a", encoding="utf-8") if args.events else None  # noqa: SIM115
 

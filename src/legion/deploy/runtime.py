@@ -237,7 +237,10 @@ class DeploymentLog:
             (self.steps if kind == "steps" else self.events).append(record)
             f = self._files.get(kind)
             if f is not None:
-                f.write(json.dumps(record, allow_nan=False, default=_json_default) + "\n")
+                f.write(
+                    json.dumps(record, allow_nan=False, ensure_ascii=False, default=_json_default)
+                    + "\n"
+                )
 
     def step(self, record: dict[str, Any]) -> None:
         self._write("steps", record)

@@ -100,7 +100,9 @@ class SimConfig:
 
     def shield_dict(self, **overrides: Any) -> dict[str, Any]:
         """This lab's limits in the file form of a shield config (workspace: the box the
-        simulated hand works in, given in the world frame)."""
+        simulated hand works in, given in the world frame; every other limit explicit)."""
+        from dataclasses import fields
+
         lo, hi = SIM_WORKSPACE_WORLD
         data: dict[str, Any] = {
             "workspace": {
@@ -109,7 +111,11 @@ class SimConfig:
                 "frame": "world",
                 "name": "sim workspace",
             },
+            "keep_out": [],
         }
+        for f in fields(ShieldConfig):
+            if f.name not in data:
+                data[f.name] = f.default
         data.update(overrides)
         return data
 
