@@ -108,7 +108,7 @@ class PassThrough:
     def __init__(self, config, period, on_intervention):
         self.target = None
 
-    def start(self, state):
+    def start(self, state, resume=False):
         self.target = state.position.copy()
 
     def check(self, obs, now, overran=False):

@@ -362,6 +362,7 @@ class Deployment:
         self._subtask = 0
         self._step = 0
         self._counts: Counter[str] = Counter()
+        self._orientation: np.ndarray | None = None
         self.shield = shield_factory(shield, self.loop.period, self._on_intervention)
         self.estop.on_trigger(lambda reason: self._stop(reason, "estop"))
 
@@ -464,8 +465,10 @@ class Deployment:
         if why:
             self._stop(why, "shield")
             raise LegionError(f"not starting '{instruction}': {why}")
-        shield.start(obs.state)
-        orientation = obs.state.orientation
+        shield.start(obs.state, resume=self._subtask > 0)
+        if self._subtask == 0 or self._orientation is None:
+            self._orientation = obs.state.orientation  # held for the whole deployment
+        orientation = self._orientation
         try:
             self.real2sim.observation(obs, layout)
         except MissingDetection as err:
@@ -477,6 +480,7 @@ class Deployment:
         k = 0  # index of the scheduled tick
         last_start: float | None = None
         overran = False
+        seen_success = False
         wake = self.estop.event
         for step in range(loop.max_steps):
             self._step = step
@@ -493,6 +497,7 @@ class Deployment:
             if why:
                 self._stop(why, "shield")
                 break
+            seen_success = seen_success or bool(obs.success)
             if loop.stop_on_success and obs.success:
                 res.success = True
                 res.status = "success"
@@ -565,9 +570,11 @@ class Deployment:
                 res.status = "stopped"
                 res.stop_reason = self.robot.stop_reason
             else:
-                final = self.robot.observe()
-                res.success = final.success
-                res.status = "success" if final.success else "step_limit"
+                final = self.robot.observe().success
+                res.success = (
+                    None if final is None and not seen_success else (seen_success or bool(final))
+                )
+                res.status = "success" if res.success else "step_limit"
         res.interventions = dict(self._counts)
         res.timing = {
             "rate_hz": loop.rate_hz,
