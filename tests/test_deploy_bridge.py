@@ -257,9 +257,7 @@ def test_deployment_across_the_process_boundary(sim_server, tmp_path):
     sub = result.subtasks[0]
     assert sub.status == "success", (sub, result.stop_reason)
     assert sub.timing["period"]["n"] > 0 and sub.timing["obs_age"]["max_ms"] < 500
-    wait_for(
-        lambda: any(e["event"] == "stop" for e in read_events(events)), what="stop logged"
-    )
+    wait_for(lambda: any(e["event"] == "stop" for e in read_events(events)), what="stop logged")
 
 
 def test_robot_process_stops_the_robot_when_the_connection_drops(sim_server):

@@ -136,7 +136,12 @@ def measured(step, target):
     return np.array(m, dtype=np.float64) if wild else target + np.array(m) * 0.05
 
 
-@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(
+    max_examples=200,
+    deadline=None,
+    database=None,  # no .hypothesis folder in the work tree
+    suppress_health_check=[HealthCheck.too_slow],
+)
 @given(setup=shield_setups(), sequence=st.lists(steps, min_size=5, max_size=30))
 def test_no_command_leaves_the_limits_whatever_the_agent_or_the_state(setup, sequence):
     """Random and adversarial proposals (NaN, inf, 1e300, far away, into walls) and random
