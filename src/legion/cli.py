@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "legion.metrics.cli",
     "legion.knowledge.cli",
     "legion.deploy.cli",
+    "legion.compose.cli",
 ]
 
 

@@ -257,6 +257,9 @@ class Executor:
         budget = self.max_return_steps
         steps = 0
 
+        def hand() -> np.ndarray:  # the point Meta-World's home pose and observation use
+            return env.data.body("hand").xpos.copy()
+
         def go(target: np.ndarray, effort: float) -> None:
             """Move the hand towards ``target`` (at most 1 cm a step, the mocap never more
             than ``MOCAP_LEAD`` ahead of the hand, so a blocked hand does not wind the mocap
@@ -264,39 +267,39 @@ class Executor:
             nonlocal steps
             recent: list[np.ndarray] = []
             for _ in range(MAX_WAYPOINT_STEPS):
-                error = target - env.tcp_center
+                now = hand()
+                error = target - now
                 if steps >= budget or np.linalg.norm(error) < HOME_TOLERANCE:
                     return
                 mocap = env.data.mocap_pos[0].copy()
-                hand = env.data.body("hand").xpos
                 wanted = mocap + np.clip(25.0 * error, -1.0, 1.0) * env.action_scale
-                wanted = np.clip(wanted, hand - MOCAP_LEAD, hand + MOCAP_LEAD)
+                wanted = np.clip(wanted, now - MOCAP_LEAD, now + MOCAP_LEAD)
                 self._step(env, np.append((wanted - mocap) / env.action_scale, effort))
                 steps += 1
-                recent = [*recent[-(STUCK_STEPS - 1) :], env.tcp_center.copy()]
+                recent = [*recent[-(STUCK_STEPS - 1) :], hand()]
                 if len(recent) == STUCK_STEPS and np.linalg.norm(recent[-1] - recent[0]) < 2e-3:
                     return
 
         # The controller's set-point starts where the hand is (the policy may have pushed the
         # mocap into an object it could not move).
-        env.data.mocap_pos[0] = env.data.body("hand").xpos
-        hand = env.tcp_center.copy()
-        if sub.put_down is not None and hand[2] > sub.put_down:
-            go(np.array([hand[0], hand[1], sub.put_down]), grip)
+        env.data.mocap_pos[0] = hand()
+        start = hand()
+        if sub.put_down is not None and start[2] > sub.put_down:
+            go(np.array([start[0], start[1], sub.put_down]), grip)
         while steps < min(MAX_RELEASE_STEPS, budget):  # let go of what the gripper holds
             full, *_ = self._step(env, np.array([0.0, 0.0, 0.0, -1.0]))
             steps += 1
             if full[3] >= GRIPPER_OPEN:
                 break
         dx, dy, dz = sub.retreat
-        go(env.tcp_center + np.array([0.0, 0.0, dz]), -1.0)
-        go(env.tcp_center + np.array([dx, dy, 0.0]), -1.0)
-        hand = env.tcp_center.copy()
-        safe = max(SAFE_HEIGHT, hand[2], home[2])
-        go(np.array([hand[0], hand[1], safe]), -1.0)
+        go(hand() + np.array([0.0, 0.0, dz]), -1.0)
+        go(hand() + np.array([dx, dy, 0.0]), -1.0)
+        now = hand()
+        safe = max(SAFE_HEIGHT, now[2], home[2])
+        go(np.array([now[0], now[1], safe]), -1.0)
         go(np.array([home[0], home[1], safe]), -1.0)
         go(home, -1.0)
-        return steps, bool(np.linalg.norm(env.tcp_center - home) < 2 * HOME_TOLERANCE)
+        return steps, bool(np.linalg.norm(hand() - home) < 2 * HOME_TOLERANCE)
 
     # ------------------------------------------------------------------ running
 

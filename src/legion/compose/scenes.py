@@ -249,18 +249,25 @@ class Scene:
         """The scene's MJCF text (self-contained: absolute asset paths)."""
         return _model_xml(self)
 
-    def model_path(self) -> Path:
-        """The scene's MJCF file in the cache folder (written on first use)."""
+    def model_path(self, checked: bool = True) -> Path:
+        """The scene's MJCF file in the cache folder (written on first use). Unless
+        ``checked`` is false, a scene used for the first time must pass its physics checks
+        (:mod:`legion.compose.physics`) first."""
         from legion.compose.mjcf import write_cached
 
-        return write_cached(self.model_xml(), f"scene-{self.name}")
+        path = write_cached(self.model_xml(), f"scene-{self.name}")
+        if checked:
+            from legion.compose.physics import ensure_checked
 
-    def compile(self):
+            ensure_checked(self, path)
+        return path
+
+    def compile(self, checked: bool = True):
         """A fresh ``(mujoco.MjModel, mujoco.MjData)`` of this scene."""
         import mujoco
 
         try:
-            model = mujoco.MjModel.from_xml_path(str(self.model_path()))
+            model = mujoco.MjModel.from_xml_path(str(self.model_path(checked)))
         except ValueError as err:
             hint = ""
             if "repeated name" in str(err):

@@ -1,0 +1,278 @@
+"""``legion compose``: long-horizon commands — plans from language, executed in one scene."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "compose",
+        help="turn a command ('clean the table') into subtasks and run them in one scene",
+        description="Match a command to a plan of the plan library (paraphrases included), "
+        "order its subtasks, and run them one after another in one simulated scene with a "
+        "policy; or list plans and scenes.",
+    )
+    p.add_argument("command", nargs="?", help="what to do, e.g. 'clean the table'")
+    p.add_argument(
+        "--order",
+        default="given",
+        help="'given' (the plan's order), 'random' (any order its constraints allow; "
+        "strict plans refuse), or a comma-separated list of step ids",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the layout and random order")
+    p.add_argument(
+        "--policy",
+        default="expert",
+        help="'expert' (Meta-World's scripted experts), a trained agent's run folder, or "
+        "package.module:factory",
+    )
+    p.add_argument(
+        "--mode",
+        default="sample",
+        choices=("sample", "mean", "recall"),
+        help="how a trained agent forms z: sampled, posterior mean, or recalled from its "
+        "knowledge component",
+    )
+    p.add_argument("--plans", help="a YAML file of extra plans")
+    p.add_argument("--scenes", help="a YAML file of extra scenes")
+    p.add_argument("--encoder", default="minilm", help="sentence encoder for plan matching")
+    p.add_argument("--plan-only", action="store_true", help="print the plan, do not run it")
+    p.add_argument("--format", choices=("table", "json"), default="table")
+    p.add_argument("--out", help="run folder for record.json, timeline.png and the video")
+    p.add_argument(
+        "--video",
+        nargs="?",
+        const="video.gif",
+        help="render a video (default name video.gif in the run folder; .mp4 needs imageio-ffmpeg)",
+    )
+    p.add_argument("--no-timeline", action="store_true", help="do not plot the timeline")
+    p.add_argument("--max-steps", type=int, default=150, help="step limit of one subtask")
+    p.add_argument("--list", action="store_true", help="list the plans")
+    p.add_argument("--list-scenes", action="store_true", help="list scenes and their subtasks")
+    p.add_argument(
+        "--check-scenes", action="store_true", help="run the physics checks of every scene"
+    )
+    p.add_argument(
+        "--build-plan-cache",
+        action="store_true",
+        help="re-embed the built-in plan phrases into the package's cache",
+    )
+    p.set_defaults(func=cmd_compose)
+
+
+def _note(args: argparse.Namespace, text: str) -> None:
+    print(text, file=sys.stderr if args.format == "json" else sys.stdout)
+
+
+def cmd_compose(args: argparse.Namespace) -> int:
+    from legion.compose.scenes import load_scenes
+    from legion.errors import LegionError
+
+    scenes = load_scenes(args.scenes)
+    if args.build_plan_cache:
+        return _build_cache()
+    if args.list_scenes:
+        return _list_scenes(args, scenes)
+    if args.check_scenes:
+        return _check_scenes(args, scenes)
+    from legion.compose.plans import load_plans
+
+    library = load_plans(args.plans, encoder=args.encoder)
+    if args.list:
+        return _list_plans(args, library)
+    if not args.command:
+        raise LegionError(
+            "say what to do, e.g. legion compose 'clean the table' (--list shows the plans)"
+        )
+    match = library.match(args.command)
+    plan = match.plan
+    order = args.order if args.order in ("given", "random") else _ids(args.order)
+    steps = plan.ordered(order, seed=args.seed)
+    planned = {
+        "command": args.command,
+        "plan": plan.name,
+        "matched_phrase": match.phrase,
+        "similarity": round(match.similarity, 4),
+        "scene": plan.scene,
+        "order": args.order,
+        "strict": plan.strict,
+        "seed": args.seed,
+        "subtasks": [
+            {
+                "index": i,
+                "id": s.id,
+                "task": f"{plan.scene}/{s.task}",
+                "instruction": plan.instruction(s),
+            }
+            for i, s in enumerate(steps)
+        ],
+    }
+    if args.plan_only:
+        if args.format == "json":
+            print(json.dumps(planned, indent=2))
+        else:
+            _print_plan(planned)
+        return 0
+    return _execute(args, plan, steps, planned)
+
+
+def _ids(text: str) -> list[str]:
+    return [s.strip() for s in text.split(",") if s.strip()]
+
+
+def _print_plan(planned: dict) -> None:
+    how = "exact" if planned["similarity"] == 1.0 else f"similarity {planned['similarity']:.2f}"
+    print(
+        f"{planned['command']!r} -> plan {planned['plan']} "
+        f"(matched {planned['matched_phrase']!r}, {how})"
+    )
+    strict = ", strict" if planned["strict"] else ""
+    print(f"scene {planned['scene']}, order {planned['order']}{strict}, seed {planned['seed']}")
+    width = max(len(s["task"]) for s in planned["subtasks"]) + 2
+    for s in planned["subtasks"]:
+        print(f"{s['index'] + 1:>2}. {s['task']:<{width}}{s['instruction']}")
+
+
+def _execute(args: argparse.Namespace, plan, steps, planned: dict) -> int:
+    import time
+    from pathlib import Path
+
+    from legion.compose.executor import Executor, write_record
+    from legion.compose.policies import load_policy
+    from legion.compose.render import RenderUnavailable, VideoRecorder, plot_timeline
+    from legion.errors import LegionError
+
+    policy = load_policy(args.policy, mode=args.mode)
+    if args.out:
+        out = Path(args.out)
+    else:
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        policy_dir = Path(args.policy)
+        base = policy_dir / "compose" if policy_dir.is_dir() else Path("runs") / "compose"
+        out = base / f"{stamp}-{plan.name}"
+    recorder = None
+    if args.video:
+        video = Path(args.video)
+        recorder = VideoRecorder(video if video.is_absolute() else out / video)
+    tasks = [s.task for s in steps]
+    executor = Executor(
+        plan.scene, tasks, policy, seed=args.seed, max_steps=args.max_steps, recorder=recorder
+    )
+    pairs = [(s.task, plan.instruction(s)) for s in steps]
+    embeddings = None
+    if getattr(policy, "uses_language", False):
+        from legion.language.embeddings import embed
+
+        embeddings = list(embed([i for _, i in pairs], args.encoder))
+    if recorder is not None:
+        try:
+            recorder.open(executor.session.model)
+        except RenderUnavailable as err:
+            _note(args, f"legion: video skipped: {err}")
+            executor.recorder = recorder = None
+    record = executor.run(pairs, command=args.command, plan=plan.name, embeddings=embeddings)
+    if recorder is not None:
+        path = recorder.close()
+        if path is not None:
+            record.files["video"] = str(path)
+    if not args.no_timeline:
+        try:
+            record.files["timeline"] = str(plot_timeline(record, out / "timeline.png"))
+        except LegionError as err:
+            _note(args, f"legion: timeline skipped: {err}")
+    write_record(record, out)
+    if args.format == "json":
+        print(json.dumps(record.to_dict(), indent=2))
+    else:
+        _print_record(record, planned)
+    return 0 if record.success else 1
+
+
+def _print_record(record, planned: dict) -> None:
+    print(
+        f"{planned['command']!r} -> plan {record.plan} on scene {record.scene} "
+        f"(policy {record.policy}, seed {record.seed})"
+    )
+    width = max(len(s.task) for s in record.subtasks) + 2
+    for s in record.subtasks:
+        result = f"success at step {s.success_step}" if s.success else f"failed ({s.steps} steps)"
+        end = {None: "superseded", True: "end ok", False: "END FAILED"}[s.end_state]
+        home = f"home in {s.return_steps}" if s.returned_home else "NOT HOME"
+        k = "" if s.knowledge_component is None else f", component {s.knowledge_component}"
+        note = f" ({s.note})" if s.note else ""
+        print(f"{s.index + 1:>2}. {s.task:<{width}}{result}, {home}, {end}{k}{note}")
+    done = sum(s.success for s in record.subtasks)
+    verdict = "SUCCESS" if record.success else "FAILURE"
+    print(
+        f"{verdict}: {done}/{len(record.subtasks)} subtasks, end state "
+        f"{'ok' if record.end_state_ok else 'failed'}, {record.env_steps} env steps, "
+        f"{record.seconds:.1f} s"
+    )
+    for name, path in record.files.items():
+        print(f"{name}: {path}")
+
+
+def _list_plans(args: argparse.Namespace, library) -> int:
+    if args.format == "json":
+        print(json.dumps([p.to_dict() for p in library.plans.values()], indent=2))
+        return 0
+    for plan in library.plans.values():
+        order = "strict order" if plan.strict else "any order"
+        print(f"{plan.name} (scene {plan.scene}, {order})")
+        if plan.description:
+            print(f"  {plan.description}")
+        print(f"  phrases: {'; '.join(plan.phrases)}")
+        for i, s in enumerate(plan.steps, 1):
+            after = f" (after {', '.join(s.after)})" if s.after else ""
+            print(f"  {i:>2}. {s.task}{after}")
+    return 0
+
+
+def _list_scenes(args: argparse.Namespace, scenes) -> int:
+    from legion.compose.subtasks import scene_subtasks
+
+    if args.format == "json":
+        out = {
+            name: scene.to_dict() | {"subtasks": list(scene_subtasks(scene))}
+            for name, scene in scenes.items()
+        }
+        print(json.dumps(out, indent=2))
+        return 0
+    for name, scene in scenes.items():
+        print(f"{name}: {scene.description}")
+        print(f"  home {list(scene.home)}")
+        for o in scene.objects:
+            state = f", starts {o.start_state}" if o.start_state else ""
+            print(f"  {o.kind:<15} at {list(o.pos)} ± {list(o.jitter)}{state}")
+        for g in scene.goals:
+            print(f"  goal of {g.task:<7} at {list(g.pos)} ± {list(g.jitter)}")
+        print(f"  subtasks: {', '.join(f'{name}/{t}' for t in scene_subtasks(scene))}")
+    return 0
+
+
+def _check_scenes(args: argparse.Namespace, scenes) -> int:
+    from legion.compose.physics import check_scene
+
+    reports = [check_scene(scene) for scene in scenes.values()]
+    if args.format == "json":
+        out = [{"scene": r.scene, "layouts": r.layouts, "problems": r.problems} for r in reports]
+        print(json.dumps(out, indent=2))
+    else:
+        for r in reports:
+            print(f"{r.scene}: {'ok' if r.ok else 'FAILED'} ({r.layouts} layouts)")
+            for problem in r.problems:
+                print(f"  {problem}")
+    return 0 if all(r.ok for r in reports) else 1
+
+
+def _build_cache() -> int:
+    from legion.compose.plans import build_phrase_cache, default_phrase_cache_path
+
+    cache = build_phrase_cache()
+    path = default_phrase_cache_path()
+    cache.save(path)
+    print(f"wrote {len(cache.vectors)} phrase embeddings ({cache.model}) to {path}")
+    return 0
