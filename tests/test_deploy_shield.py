@@ -1,10 +1,17 @@
 """The safety shield: properties over thousands of random and adversarial commands and
 states (hypothesis), the watchdog, stale observations, overruns and the emergency stop."""
 
+import os
 import subprocess
 import sys
+import tempfile
 import threading
 import time
+
+# Hypothesis caches under ./.hypothesis unless told otherwise: keep the work tree clean.
+os.environ.setdefault(
+    "HYPOTHESIS_STORAGE_DIRECTORY", os.path.join(tempfile.gettempdir(), "legion-hypothesis")
+)
 
 import numpy as np
 import pytest
