@@ -179,6 +179,17 @@ def kernel_times(repeats: int) -> list[dict]:
     return rows
 
 
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def table(rows: list[dict], cols: list[str]) -> str:
     def fmt(v: Any) -> str:
         if isinstance(v, float):
@@ -217,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
         rows += run_case("(c) 15000x8, 10 clusters", X, y, args.repeats, not args.no_sklearn, None)
     threads = os.environ.get("OMP_NUM_THREADS", "unset")
     print(
-        f"# knowledge_fit: {platform.processor() or platform.machine()}, {os.cpu_count()} "
+        f"# knowledge_fit: {cpu_model()}, {os.cpu_count()} "
         f"CPUs, OMP_NUM_THREADS={threads}, numpy {np.__version__}, "
         f"{time.strftime('%Y-%m-%d %H:%M %Z')}"
     )
