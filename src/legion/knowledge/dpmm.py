@@ -18,7 +18,7 @@ import numpy as np
 from legion.errors import LegionError
 from legion.knowledge.config import DPMMConfig
 from legion.knowledge.gaussians import ObsModel, Prior, obs_model
-from legion.knowledge.stick import expected_weights, sorted_rank
+from legion.knowledge.stick import compact_rank, expected_weights, sorted_rank
 from legion.knowledge.suffstats import SuffStats, summarize
 from legion.knowledge.vb import Fitting, Globals, elbo, global_step, kmeans_pp_labels, local_step
 
@@ -209,7 +209,7 @@ class DPMM:
         keep = np.flatnonzero(counts > floor)
         memo = {k: v.take(keep) for k, v in memo.items()}
         total = total.take(keep)
-        rank = _compact(st.globals.sticks.rank[keep])
+        rank = compact_rank(st.globals.sticks.rank[keep])
         g = global_step(self.obs, st.prior, self.config.alpha, total, rank)
         self._state = ModelState(
             dim=st.dim,
@@ -396,9 +396,3 @@ def _sum(
     for st in items[1:]:
         total = total + st
     return total
-
-
-def _compact(rank: np.ndarray) -> np.ndarray:
-    from legion.knowledge.stick import compact_rank
-
-    return compact_rank(rank)

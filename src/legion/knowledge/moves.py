@@ -156,12 +156,14 @@ def try_births(fit: Fitting) -> int:
 
 
 def propose_birth(fit: Fitting, rows: np.ndarray, target: int | None) -> bool:
-    """One birth: fresh components for the points ``rows``; the points are reassigned among
-    all components by a local step restricted to them; accepted if the ELBO improves.
+    """One birth: fresh components for the points ``rows``, which are then reassigned among
+    all components by local steps restricted to them (alternated with global steps); adopted
+    if the exact ELBO improves.
 
     ``target`` is the index of the component the points came from (``None`` for the poorly
-    explained points); if it is left nearly empty, the largest fresh component takes its
-    index, so that indices of existing components stay stable.
+    explained points). For a target two variants are tried — the points may return to it, or
+    not — and the better one is judged. If the target is left nearly empty, the largest fresh
+    component takes its index, so that indices of existing components stay stable.
     """
     cfg = fit.cfg
     n = rows.size
