@@ -349,6 +349,21 @@ def test_watchdog_stops_the_robot_when_the_agent_hangs():
     assert len(robot.commands) == 3  # the hung tick's command was dropped by the latch
 
 
+def test_slow_preparation_outside_the_loop_does_not_trip_the_watchdog():
+    class SlowStart(HoldAgent):
+        def prepare(self, instruction):
+            self.prepared = instruction
+            time.sleep(0.5)  # e.g. embedding a new instruction: 10 watchdog periods
+
+    robot = PointRobot()
+    robot.success_after = 3
+    agent = SlowStart()
+    result = point_deployment(agent, robot, rate_hz=20, stall_periods=2).run("  go  there ")
+    assert agent.prepared == "go there"
+    assert result.subtasks[0].status == "success"
+    assert robot.stops[0][1] == "deployment finished"
+
+
 def test_emergency_stop_from_another_thread_stops_at_once():
     robot = PointRobot()
     estop = EmergencyStop()

@@ -241,6 +241,11 @@ class Agent(Protocol):
     detections. ``act`` returns Meta-World's 4-d action: end-effector displacement in
     ``[-1, 1]`` per axis (× the action scale, 1 cm by default, per control period) and the
     gripper effort (−1 open, +1 close). ``reset`` starts a new subtask.
+
+    An agent may also define ``prepare(instruction)``: the runtime calls it after ``reset``
+    and before the subtask's control loop starts, with the robot at rest and the watchdog
+    not armed — the place for work too slow for a control period (embedding a new
+    instruction, a first forward pass that initialises a GPU).
     """
 
     obs_layout: str

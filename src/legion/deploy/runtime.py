@@ -160,24 +160,35 @@ class GuardedRobot:
 
 
 class Watchdog:
-    """Stops the robot when the loop has not kicked it for ``timeout`` seconds."""
+    """Stops the robot when, while armed, the loop has not kicked it for ``timeout``
+    seconds. The runtime arms it for the control loop of each subtask only: preparing a
+    subtask (embedding a new instruction, warming up a model) happens with the robot at
+    rest and may take longer than a period."""
 
     def __init__(self, timeout: float, on_stall: Callable[[str], None]) -> None:
         self.timeout = float(timeout)
         self.on_stall = on_stall
         self._last = time.monotonic()
+        self._armed = False
         self._done = threading.Event()
         self._thread = threading.Thread(target=self._run, name="legion-watchdog", daemon=True)
         self.fired = False
 
-    def __enter__(self) -> Watchdog:
-        self._last = time.monotonic()
+    def start(self) -> Watchdog:
         self._thread.start()
         return self
 
-    def __exit__(self, *exc: Any) -> None:
+    def close(self) -> None:
         self._done.set()
-        self._thread.join(timeout=1.0)
+        if self._thread.is_alive():
+            self._thread.join(timeout=1.0)
+
+    def arm(self) -> None:
+        self._last = time.monotonic()
+        self._armed = True
+
+    def disarm(self) -> None:
+        self._armed = False
 
     def kick(self) -> None:
         self._last = time.monotonic()
@@ -185,10 +196,20 @@ class Watchdog:
     def _run(self) -> None:
         while not self._done.wait(self.timeout / 4):
             idle = time.monotonic() - self._last
-            if idle > self.timeout:
+            if self._armed and idle > self.timeout:
                 self.fired = True
                 self.on_stall(f"watchdog: no control tick for {idle * 1e3:.0f} ms")
                 return
+
+
+class _NoWatchdog:
+    def arm(self) -> None: ...
+
+    def disarm(self) -> None: ...
+
+    def kick(self) -> None: ...
+
+    def close(self) -> None: ...
 
 
 # --------------------------------------------------------------------------- logging
@@ -363,6 +384,7 @@ class Deployment:
         self._step = 0
         self._counts: Counter[str] = Counter()
         self._orientation: np.ndarray | None = None
+        self._watchdog: Watchdog | _NoWatchdog = _NoWatchdog()
         self.shield = shield_factory(shield, self.loop.period, self._on_intervention)
         self.estop.on_trigger(lambda reason: self._stop(reason, "estop"))
 
@@ -403,16 +425,13 @@ class Deployment:
             texts = [validate_instruction(i) for i in instructions]
             if not texts:
                 raise LegionError("no instruction given")
-            wd = (
+            self._watchdog = (
                 Watchdog(
                     self.loop.stall_periods * self.loop.period, lambda r: self._stop(r, "watchdog")
-                )
+                ).start()
                 if self.use_watchdog
-                else None
+                else _NoWatchdog()
             )
-            if wd is not None:
-                wd.__enter__()
-            self._kick = wd.kick if wd is not None else (lambda: None)
             try:
                 for i, text in enumerate(texts):
                     self._subtask = i
@@ -421,8 +440,7 @@ class Deployment:
                     if res.status in ("stopped", "error") or self.robot.stopped:
                         break
             finally:
-                if wd is not None:
-                    wd.__exit__(None, None, None)
+                self._watchdog.close()
         except BaseException as err:  # noqa: BLE001 - the robot must stop whatever happened
             error = err
             self._stop(f"error: {err}", "error")
@@ -459,6 +477,9 @@ class Deployment:
         self._step = 0
         self._event("subtask", instruction=instruction)
         self.agent.reset()
+        prepare = getattr(self.agent, "prepare", None)
+        if prepare is not None:
+            prepare(instruction)  # heavy per-instruction work, outside the real-time loop
         self.real2sim.reset()
         obs = self.robot.observe()
         why = shield.check(obs, clock.now(), False)
@@ -482,6 +503,7 @@ class Deployment:
         overran = False
         seen_success = False
         wake = self.estop.event
+        self._watchdog.arm()
         for step in range(loop.max_steps):
             self._step = step
             if self.robot.stopped:
@@ -522,7 +544,7 @@ class Deployment:
                 break
             sent = self.robot.send(cmd)
             end = clock.now()
-            self._kick()
+            self._watchdog.kick()
             res.steps = step + 1
             age = now - obs.state.stamp
             cam_age = None if obs.camera_stamp is None else now - obs.camera_stamp
@@ -565,6 +587,7 @@ class Deployment:
             )
             if clock.wait_until(t0 + k * period, wake):
                 break
+        self._watchdog.disarm()
         if res.status == "running":
             if self.robot.stopped:
                 res.status = "stopped"
