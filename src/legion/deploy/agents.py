@@ -106,6 +106,10 @@ class ExpertAgent:
     def reset(self) -> None:
         pass
 
+    def prepare(self, instruction: str) -> None:
+        """Resolve the instruction's task and build its expert before the loop starts."""
+        self._policy(instruction)
+
     def act(self, observation: np.ndarray, instruction: str) -> np.ndarray:
         obs = np.asarray(observation, dtype=np.float64)
         if obs.shape != (39,):
