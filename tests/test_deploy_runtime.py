@@ -54,7 +54,7 @@ def test_the_simulated_lab_is_offset_and_rotated_from_the_simulation():
     assert np.degrees(np.arccos((np.trace(cal.base_from_world.rotation) - 1) / 2)) > 45
     robot = SimRobot(cfg)
     obs = robot.observe()
-    hand = robot.env.full_obs[:3]
+    hand = robot.physics.observation()[:3]
     # The robot reports its TCP in its own base frame, not the simulation's coordinates.
     assert np.linalg.norm(obs.state.position - hand) > 0.1
     assert {d.label for d in obs.detections} == {"obj1", "goal"}
@@ -108,7 +108,7 @@ class PassThrough:
     def __init__(self, config, period, on_intervention):
         self.target = None
 
-    def start(self, state, resume=False):
+    def start(self, state):
         self.target = state.position.copy()
 
     def check(self, obs, now, overran=False):
@@ -307,3 +307,40 @@ def test_instructions_resolve_to_tasks_by_exact_description():
     assert resolve_task("Shut the drawer.") == "drawer-close"
     assert resolve_task("drawer close") == "drawer-close"
     assert resolve_task("  DRAWER-CLOSE ") == "drawer-close"
+
+
+def test_expert_runs_a_long_horizon_scene_one_subtask_per_instruction(tmp_path):
+    """A scene of legion.compose behind the simulated robot: each instruction activates its
+    subtask (the hand brought home in between), the camera reports that subtask's objects
+    and goal, and the expert, resolving the same instructions, solves them in a row."""
+    clock = FakeClock()
+    cfg = SimConfig("table", seed=0, scene=True).with_noise()
+    robot = SimRobot(cfg, clock=clock.now)
+    dep = Deployment(
+        ExpertAgent(catalogue=robot.physics.catalogue),
+        robot,
+        calibration=cfg.calibration(),
+        shield=cfg.shield_config(max_tracking_error=0.3),
+        clock=clock,
+        watchdog=False,
+        log=DeploymentLog(tmp_path),
+    )
+    result = dep.run(["drawer open", "drawer close", "button press topdown"])
+    assert robot.subtasks == [
+        "table/drawer-open",
+        "table/drawer-close",
+        "table/button-press-topdown",
+    ]
+    assert [s.status for s in result.subtasks] == ["success"] * 3, result.to_dict()
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["success"] is True
+
+
+def test_sim_spec_parsing():
+    from legion.deploy.sim import parse_sim_target
+
+    assert parse_sim_target("sim") is None
+    assert parse_sim_target("sim:drawer-close-v3") == ("drawer-close", False)
+    assert parse_sim_target("sim:table") == ("table", True)
+    with pytest.raises(LegionError, match="scenes: table"):
+        parse_sim_target("sim:tabel")

@@ -61,9 +61,9 @@ def resolve_task(instruction: str, catalogue=None, encoder: str | None = None) -
 
     key = norm(instruction)
     for spec in cat:
-        if key in (spec.name, norm(spec.name.replace("-", " "))) or key in map(
-            norm, spec.descriptions
-        ):
+        bare = spec.name.rsplit("/", 1)[-1]  # a scene's subtask: "table/drawer-close"
+        names = (spec.name, bare, norm(bare.replace("-", " ")))
+        if key in names or key in map(norm, spec.descriptions):
             return spec.name
     from legion.language import embed
     from legion.language.encoder import DEFAULT_ENCODER

@@ -17,7 +17,8 @@ difference. The transport is plain TCP from the standard library:
   altered, replayed or reordered message is detected, and the robot is stopped.
 * **Requests** (client → server, one answer each): ``observe`` → ``{"ok", "observation"}``,
   ``send`` with ``command`` → ``{"ok"}``, ``stop`` with ``reason``, ``ping`` →
-  ``{"ok", "time"}`` (the heartbeat, and the clock-offset estimate), ``bye``.
+  ``{"ok", "time"}`` (the heartbeat, and the clock-offset estimate), ``begin`` with
+  ``instruction`` (a subtask starts; robots that do not care ignore it), ``bye``.
 * **Safety.** The server binds to loopback unless explicitly allowed otherwise, serves one
   commander at a time (others are told ``busy``), and stops the robot when a session ends for
   any reason: ``bye``, a dropped connection, no message for ``heartbeat_timeout`` seconds, a
@@ -377,6 +378,11 @@ class RobotServer:
                     chan.send({"ok": True})
                 elif op == "ping":
                     chan.send({"ok": True, "time": time.monotonic()})
+                elif op == "begin":
+                    begin = getattr(self.robot, "begin_subtask", None)
+                    if begin is not None:
+                        begin(str(msg.get("instruction", "")))
+                    chan.send({"ok": True})
                 elif op == "bye":
                     chan.send({"ok": True})
                     return "agent said bye"
@@ -502,6 +508,9 @@ class RemoteRobot:
 
     def send(self, command: Command) -> None:
         self._call({"op": "send", "command": command.to_dict()})
+
+    def begin_subtask(self, instruction: str) -> None:
+        self._call({"op": "begin", "instruction": instruction})
 
     def stop(self, reason: str = "") -> None:
         # If this fails the connection is gone, and the server stops the robot by itself.

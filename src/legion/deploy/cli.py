@@ -56,10 +56,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "calibration from point pairs), `legion deploy serve` (the robot side of the network "
         "bridge, for a simulated robot), `legion deploy estop` (emergency-stop a running "
         "deployment from another process).",
-        epilog="robots: sim (task resolved from the first command), sim:TASK, "
-        "remote:HOST:PORT (a robot process behind `legion deploy serve` or your own "
-        "RobotServer). Exit status: 0 all subtasks succeeded, 1 a subtask failed or was "
-        "stopped, 2 bad input.",
+        epilog="robots: sim (task resolved from the first command), sim:TASK, sim:SCENE (a "
+        "long-horizon scene: one subtask per --command), remote:HOST:PORT (a robot process "
+        "behind `legion deploy serve` or your own RobotServer). Exit status: 0 all subtasks "
+        "succeeded, 1 a subtask failed or was stopped, 2 bad input.",
     )
     p.__class__ = _DeployParser
     p.add_argument(
@@ -73,7 +73,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         choices=("expert", "random", "adversarial"),
         help="a built-in policy instead of RUN_DIR: Meta-World's scripted expert, or a test policy",
     )
-    p.add_argument("--robot", required=True, help="sim, sim:TASK or remote:HOST:PORT")
+    p.add_argument("--robot", required=True, help="sim, sim:TASK, sim:SCENE or remote:HOST:PORT")
     p.add_argument(
         "--command",
         action="append",
@@ -136,7 +136,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "remote:127.0.0.1:PORT` drives it. Every session's end stops the robot; each new "
         "session starts a new episode.",
     )
-    s.add_argument("--robot", required=True, help="sim:TASK")
+    s.add_argument("--robot", required=True, help="sim:TASK or sim:SCENE")
     s.add_argument("--host", default="127.0.0.1", help="listen address (loopback only)")
     s.add_argument("--port", type=int, default=47650, help="TCP port (0: any free port)")
     s.add_argument(
@@ -168,7 +168,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 # --------------------------------------------------------------------------- helpers
 
 
-def _sim_config(task: str, args: argparse.Namespace):
+def _sim_config(task: str, args: argparse.Namespace, scene: bool = False):
     from legion.deploy.sim import SimConfig
     from legion.errors import LegionError
 
@@ -177,7 +177,7 @@ def _sim_config(task: str, args: argparse.Namespace):
             raise LegionError(f"--{name.replace('_', '-')} must be >= 0")
     if args.drop_rate >= 1:
         raise LegionError("--drop-rate must be below 1")
-    cfg = SimConfig(task, seed=args.seed, layout_mode=args.layout_mode)
+    cfg = SimConfig(task, seed=args.seed, layout_mode=args.layout_mode, scene=scene)
     return cfg.with_noise(args.noise, args.latency, args.drop_rate)
 
 
@@ -224,17 +224,22 @@ def cmd_deploy(args: argparse.Namespace) -> int:
     robot: Any
     task = args.task
     sim_cfg = None
+    scene_catalogue = None  # a simulated scene: the expert resolves each subtask in it
     if robot_spec == "sim" or robot_spec.startswith("sim:"):
         from legion.deploy.sim import SimRobot, parse_sim_target
 
-        sim_task = parse_sim_target(robot_spec)
-        if sim_task is None:
+        target = parse_sim_target(robot_spec)
+        if target is None:
             first = validate_instruction(args.command[0])
-            sim_task = task or resolve_task(first, encoder=args.encoder)
-            print(f"legion deploy: {first!r} → simulated task {sim_task}", file=sys.stderr)
-        task = task or sim_task
-        sim_cfg = _sim_config(sim_task, args)
+            target = (task or resolve_task(first, encoder=args.encoder), False)
+            print(f"legion deploy: {first!r} → simulated task {target[0]}", file=sys.stderr)
+        sim_name, is_scene = target
+        if not is_scene:
+            task = task or sim_name
+        sim_cfg = _sim_config(sim_name, args, scene=is_scene)
         robot = SimRobot(sim_cfg)
+        if is_scene:
+            scene_catalogue = robot.physics.catalogue
     elif robot_spec.startswith("remote:"):
         from legion.deploy.bridge import RemoteRobot, load_token
 
@@ -243,7 +248,9 @@ def cmd_deploy(args: argparse.Namespace) -> int:
         host, port = _parse_remote(robot_spec)
         robot = RemoteRobot(host, port, load_token(args.token_file))
     else:
-        raise LegionError(f"unknown robot {robot_spec!r}: use sim, sim:TASK or remote:HOST:PORT")
+        raise LegionError(
+            f"unknown robot {robot_spec!r}: use sim, sim:TASK, sim:SCENE or remote:HOST:PORT"
+        )
 
     # From here on a robot is connected: whatever goes wrong leaves it stopped.
     try:
@@ -263,7 +270,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
             )
             agent_name = str(args.run_dir)
         else:
-            agent = make_agent(args.agent, task=task, seed=args.seed)
+            agent = make_agent(args.agent, task=task, seed=args.seed, catalogue=scene_catalogue)
             agent_name = args.agent + (f" ({task})" if args.agent == "expert" and task else "")
         out = Path(args.out) if args.out else Path("runs/deploy") / time.strftime("%Y%m%d-%H%M%S")
         log = DeploymentLog(out)
@@ -381,14 +388,16 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from legion.deploy.sim import SimRobot, parse_sim_target
     from legion.errors import LegionError
 
-    task = parse_sim_target(args.robot.strip()) if args.robot.startswith("sim") else None
-    if task is None:
-        raise LegionError("`legion deploy serve` serves a simulated robot: --robot sim:TASK")
+    target = parse_sim_target(args.robot.strip()) if args.robot.startswith("sim") else None
+    if target is None:
+        raise LegionError(
+            "`legion deploy serve` serves a simulated robot: --robot sim:TASK or sim:SCENE"
+        )
     if args.token_file and not Path(args.token_file).exists():
         create_token_file(args.token_file)
         print(f"created token file {args.token_file}", file=sys.stderr)
     token = load_token(args.token_file)
-    cfg = _sim_config(task, args)
+    cfg = _sim_config(target[0], args, scene=target[1])
     robot = SimRobot(cfg)
     if args.write_config:
         d = Path(args.write_config)

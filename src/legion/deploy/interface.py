@@ -230,6 +230,10 @@ class Robot(Protocol):
         """Stop now and hold; ignore further commands until the operator re-enables."""
         ...
 
+    # Optional: ``begin_subtask(instruction: str) -> None``, called before each subtask
+    # while the robot is at rest (a simulated scene activates the subtask; a lab may switch
+    # which tags mark the subtask's objects and goal).
+
 
 @runtime_checkable
 class Agent(Protocol):

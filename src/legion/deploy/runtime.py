@@ -142,6 +142,13 @@ class GuardedRobot:
     def observe(self) -> RobotObservation:
         return self.robot.observe()
 
+    def begin_subtask(self, instruction: str) -> None:
+        """Tell the robot side which subtask starts, when it wants to know (a simulated
+        scene activates it; a lab may switch which tags mark the subtask's objects)."""
+        begin = getattr(self.robot, "begin_subtask", None)
+        if begin is not None:
+            begin(instruction)
+
     def send(self, command: Command) -> bool:
         """Send unless stopped; True when sent."""
         with self._lock:
@@ -480,13 +487,14 @@ class Deployment:
         prepare = getattr(self.agent, "prepare", None)
         if prepare is not None:
             prepare(instruction)  # heavy per-instruction work, outside the real-time loop
+        self.robot.begin_subtask(instruction)
         self.real2sim.reset()
         obs = self.robot.observe()
         why = shield.check(obs, clock.now(), False)
         if why:
             self._stop(why, "shield")
             raise LegionError(f"not starting '{instruction}': {why}")
-        shield.start(obs.state, resume=self._subtask > 0)
+        shield.start(obs.state)
         if self._subtask == 0 or self._orientation is None:
             self._orientation = obs.state.orientation  # held for the whole deployment
         orientation = self._orientation

@@ -268,7 +268,7 @@ def braking_distance(step: float, delta: float) -> float:
 class Shield(Protocol):
     """What the runtime needs from a shield (the real one is :class:`SafetyShield`)."""
 
-    def start(self, state: RobotState, resume: bool = False) -> None: ...
+    def start(self, state: RobotState) -> None: ...
 
     def check(self, obs: RobotObservation, now: float, overran: bool) -> str | None: ...
 
@@ -336,15 +336,10 @@ class SafetyShield:
                 return f"inside keep-out zone {box.name or i}"
         return None
 
-    def start(self, state: RobotState, resume: bool = False) -> None:
-        """Begin a subtask. The first starts from the measured TCP pose, at rest; with
-        ``resume`` a later one starts from the last target let through (where the robot,
-        holding it, now stands) so consecutive subtasks do not jump back by the tracking
-        lag. Raises :class:`LegionError` when the robot is not in a safe place."""
-        if resume and self._target is not None:
-            self._step = np.zeros(3)
-            self._overruns = 0
-            return
+    def start(self, state: RobotState) -> None:
+        """Begin a subtask from the measured TCP pose, at rest: the first target is where the
+        robot is (for a position-controlled arm: hold here). Raises :class:`LegionError` when
+        the robot is not in a safe place."""
         if not state.is_finite():
             raise LegionError("the robot state contains NaN or inf; not starting")
         why = self.free(state.position)

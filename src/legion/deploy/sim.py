@@ -12,6 +12,10 @@ transforms, the shield and the loop are exercised exactly as on a real arm.
 Each command advances the physics by one Meta-World step (one control period); without
 commands the simulation stands still, as a position-controlled arm holds its target. After
 ``stop()`` every command is rejected (and counted) until :meth:`SimRobot.reset`.
+
+Behind the robot is either one Meta-World task (:class:`TaskPhysics`) or a long-horizon
+scene of :mod:`legion.compose` (:class:`ScenePhysics`), where each instruction activates one
+of the scene's subtasks.
 """
 
 from __future__ import annotations
@@ -65,8 +69,10 @@ def _default_world_from_camera() -> RigidTransform:
 
 @dataclass(frozen=True)
 class SimConfig:
-    """The simulated lab: task, frames (ground truth), sensor imperfections."""
+    """The simulated lab: task (or long-horizon scene), frames (ground truth), sensor
+    imperfections."""
 
+    #: A catalogue task, or with ``scene=True`` a scene of :mod:`legion.compose`.
     task: str
     seed: int = 0
     layout_mode: str = "random"
@@ -87,6 +93,13 @@ class SimConfig:
     #: Probability that a camera frame is lost (the previous one is reported again).
     drop_rate: float = 0.0
     gripper: GripperSpec = GripperSpec()
+    #: ``task`` names a long-horizon scene: one table with several objects, one subtask
+    #: per instruction (see :class:`ScenePhysics`).
+    scene: bool = False
+
+    @property
+    def kind(self) -> str:
+        return "scene" if self.scene else "task"
 
     def calibration(self) -> Calibration:
         """The exact calibration of this lab (what a perfect calibration would measure)."""
@@ -95,7 +108,7 @@ class SimConfig:
             base_from_world=base_from_world,
             base_from_camera=base_from_world @ self.world_from_camera,
             ee_from_hand=self.ee_from_hand,
-            meta={"note": f"ground truth of the simulated lab (task {self.task})"},
+            meta={"note": f"ground truth of the simulated lab ({self.kind} {self.task})"},
         )
 
     def shield_dict(self, **overrides: Any) -> dict[str, Any]:
@@ -160,15 +173,12 @@ def _small_rotation(rng: np.random.Generator, std: float) -> np.ndarray:
     return rpy_to_matrix(*w)
 
 
-class SimRobot:
-    """A :class:`~legion.deploy.interface.Robot` on a Meta-World task (see the module
-    docstring)."""
+class TaskPhysics:
+    """The simulation behind a :class:`SimRobot` on one Meta-World task."""
 
-    def __init__(self, config: SimConfig, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, config: SimConfig) -> None:
         from legion.tasks.env import TaskEnv
 
-        self.config = config
-        self.clock = clock
         # Long enough for any number of subtasks; the runtime enforces the step limit.
         self.env = TaskEnv(
             config.task,
@@ -177,7 +187,115 @@ class SimRobot:
             seed=config.seed,
             max_episode_steps=1_000_000,
         )
-        self.task = self.env.task
+        self.name = self.env.task
+        self.active = self.name
+
+    @property
+    def mw(self) -> Any:
+        """The Meta-World env whose task is active (physics, mocap, action scale)."""
+        return self.env.mw
+
+    def reset(self, seed: int | None) -> np.ndarray:
+        self.env.reset(seed=seed)
+        return self.observation()
+
+    def observation(self) -> np.ndarray:
+        return np.asarray(self.env.full_obs, dtype=np.float64)
+
+    def step(self, action: np.ndarray) -> bool:
+        _, _, _, _, info = self.env.step(action)
+        return bool(info["success"])
+
+    def begin(self, instruction: str) -> str:
+        return self.name
+
+    def close(self) -> None:
+        self.env.close()
+
+
+class _Full39:
+    obs_layout = "full39"
+
+
+class ScenePhysics:
+    """The simulation behind a :class:`SimRobot` on a long-horizon scene of
+    :mod:`legion.compose`: one table with several objects, a Meta-World env per subtask, all
+    simulating the same state. Each instruction is resolved to one of the scene's subtasks
+    (:func:`~legion.deploy.agents.resolve_task` over the scene's subtasks), which becomes the
+    active task: its objects and goal are what the camera reports, its success what the
+    robot reports. Before every subtask but the first, the hand is brought home with the
+    scene's scripted return-home (as ``legion compose`` does between subtasks)."""
+
+    def __init__(self, config: SimConfig) -> None:
+        try:
+            from legion.compose.catalogue import scene_task_spec
+            from legion.compose.executor import Executor
+            from legion.compose.subtasks import scene_subtasks
+        except ImportError as err:  # pragma: no cover - compose ships with LEGION
+            raise LegionError(f"long-horizon scenes need legion.compose: {err}") from None
+        from legion.tasks.catalogue import Catalogue
+
+        self.tasks = scene_subtasks(config.task)
+        self.executor = Executor(config.task, self.tasks, _Full39(), seed=config.seed)
+        self.session = self.executor.session
+        self.name = self.session.scene.name
+        self.catalogue = Catalogue(
+            tasks={f"{self.name}/{t}": scene_task_spec(self.name, t) for t in self.tasks}
+        )
+        self.seed = config.seed
+        self.active = self.tasks[0]
+        self._started = False
+        self._grip = -1.0
+        self._obs = np.zeros(39)
+
+    @property
+    def mw(self) -> Any:
+        return self.session.envs[self.active]
+
+    def reset(self, seed: int | None) -> np.ndarray:
+        self.session.reset(self.seed if seed is None else seed)
+        self.active = self.tasks[0]
+        self._started = False
+        self._grip = -1.0
+        self._obs = np.asarray(self.mw.activate(), dtype=np.float64)
+        return self._obs
+
+    def observation(self) -> np.ndarray:
+        return self._obs
+
+    def step(self, action: np.ndarray) -> bool:
+        full, _, _, _, info = self.mw.step(np.clip(action, -1.0, 1.0))
+        self._obs = np.asarray(full, dtype=np.float64)
+        self._grip = float(np.clip(action[3], -1.0, 1.0))
+        return bool(info["success"])
+
+    def begin(self, instruction: str) -> str:
+        from legion.deploy.agents import resolve_task
+
+        task = resolve_task(instruction, self.catalogue).split("/", 1)[1]
+        if self._started:
+            self.executor.return_home(self.mw, self._grip)
+        self._started = True
+        self.active = task
+        self._obs = np.asarray(self.mw.activate(), dtype=np.float64)
+        return f"{self.name}/{task}"
+
+    def close(self) -> None:
+        for env in self.session.envs.values():
+            env.close()
+
+
+class SimRobot:
+    """A :class:`~legion.deploy.interface.Robot` on a Meta-World task or scene (see the
+    module docstring)."""
+
+    def __init__(self, config: SimConfig, clock: Callable[[], float] = time.monotonic) -> None:
+        self.config = config
+        self.clock = clock
+        self.physics: TaskPhysics | ScenePhysics = (
+            ScenePhysics(config) if config.scene else TaskPhysics(config)
+        )
+        self.task = self.physics.name
         self._base_from_world = config.world_from_base.inverse()
         self._camera_from_world = config.world_from_camera.inverse()
         self._lock = threading.RLock()
@@ -189,29 +307,43 @@ class SimRobot:
     def reset(self, seed: int | None = None) -> np.ndarray:
         """A new episode (a new layout unless ``layout_mode='fixed'``); clears the stop."""
         with self._lock:
-            obs, _ = self.env.reset(seed=seed)
+            obs = self.physics.reset(seed)
             self.stopped = False
             self.stop_reasons: list[tuple[float, str]] = []
             self.commands: list[Command] = []
+            self.subtasks: list[str] = []
             self.rejected = 0
             self.saturated = 0
             self.success = False
-            self._history: deque[_Snapshot] = deque(maxlen=256)
-            self._camera_out: tuple[tuple[Detection, ...], float] | None = None
             self._frozen_at: float | None = None
-            self.has_obj2 = bool(np.any(np.asarray(obs)[11:18] != 0))
-            mw = self.env.mw
-            # The weld between the simulated hand and its target sags a few millimetres;
-            # compensate so that a target at the current TCP holds the arm still.
-            self._sag = np.array(mw.data.mocap_pos[0]) - np.asarray(self.env.full_obs[:3])
-            self._snapshot(False)
-            return np.asarray(self.env.full_obs, dtype=np.float64)
+            self._restart_sensors()
+            return obs
+
+    def _restart_sensors(self) -> None:
+        """Forget what the sensors saw (a new episode or subtask) and take a fresh frame."""
+        mw = self.physics.mw
+        # The weld between the simulated hand and its target sags a few millimetres;
+        # compensate so that a target at the current TCP holds the arm still.
+        self._sag = np.array(mw.data.mocap_pos[0]) - self.physics.observation()[:3]
+        self._history: deque[_Snapshot] = deque(maxlen=256)
+        self._camera_out: tuple[tuple[Detection, ...], float] | None = None
+        self._snapshot(False)
+
+    def begin_subtask(self, instruction: str) -> None:
+        """Called by the runtime before each subtask: a scene activates the subtask the
+        instruction asks for (after bringing the hand home); a task does nothing."""
+        with self._lock:
+            name = self.physics.begin(instruction)
+            self.subtasks.append(name)
+            if self.config.scene:
+                self.success = False
+                self._restart_sensors()
 
     def _snapshot(self, success: bool) -> None:
-        mw = self.env.mw
+        mw = self.physics.mw
         rot = quat_to_matrix(np.array(mw.data.body("hand").xquat))
         self._history.append(
-            _Snapshot(self.clock(), np.array(self.env.full_obs, dtype=np.float64), rot, success)
+            _Snapshot(self.clock(), self.physics.observation().copy(), rot, success)
         )
 
     def _at_age(self, latency: float) -> tuple[_Snapshot, float]:
@@ -275,7 +407,7 @@ class SimRobot:
         objs: list[tuple[str, int, np.ndarray, np.ndarray]] = [
             ("obj1", 0, o[4:7], o[7:11]),
         ]
-        if self.has_obj2:
+        if np.any(o[11:18] != 0):  # Meta-World pads a missing second object with zeros
             objs.append(("obj2", 1, o[11:14], o[14:18]))
         objs.append(("goal", 2, o[36:39], np.array([1.0, 0.0, 0.0, 0.0])))
         dets = []
@@ -303,14 +435,13 @@ class SimRobot:
                 return
             r_cmd = quat_to_matrix(command.orientation)
             hand_target = self.hand_world_from_tcp(command.position, r_cmd) + self._sag
-            mw = self.env.mw
+            mw = self.physics.mw
             delta = (hand_target - np.asarray(mw.data.mocap_pos[0])) / mw.action_scale
             if np.abs(delta).max() > 1.0:
                 self.saturated += 1
             effort = self.config.gripper.effort_from_opening(float(command.gripper_opening))
             action = np.append(np.clip(delta, -1.0, 1.0), np.clip(effort, -1.0, 1.0))
-            _, _, _, _, info = self.env.step(action)
-            self.success = bool(info["success"])
+            self.success = self.physics.step(action)
             self._snapshot(self.success)
 
     def stop(self, reason: str = "") -> None:
@@ -319,7 +450,7 @@ class SimRobot:
             self.stop_reasons.append((self.clock(), reason))
 
     def close(self) -> None:
-        self.env.close()
+        self.physics.close()
 
     # ------------------------------------------------------------------ calibration data
 
@@ -338,23 +469,32 @@ class SimRobot:
         return base, cam
 
 
-def parse_sim_target(spec: str, catalogue=None) -> str | None:
-    """The task of a ``sim[:TASK|SCENE]`` robot spec (None for a bare ``sim``)."""
+def parse_sim_target(spec: str, catalogue=None) -> tuple[str, bool] | None:
+    """``(name, is_scene)`` of a ``sim[:TASK|SCENE]`` robot spec (None for a bare ``sim``)."""
     from legion.tasks.catalogue import load_catalogue
 
     if spec == "sim":
         return None
     if not spec.startswith("sim:") or not spec[4:].strip():
-        raise LegionError(f"bad robot {spec!r}: use sim, sim:TASK or remote:HOST:PORT")
+        raise LegionError(f"bad robot {spec!r}: use sim, sim:TASK, sim:SCENE or remote:HOST:PORT")
     name = spec[4:].strip()
     cat = catalogue or load_catalogue()
     if name in cat:
-        return cat.get(name).name
+        return cat.get(name).name, False
+    scenes = _scene_names()
+    if name in scenes:
+        return name, True
     try:
         cat.get(name)
     except LegionError as err:
-        raise LegionError(
-            f"{err}; long-horizon scenes are not available in this installation, so "
-            "sim:NAME must name a task"
-        ) from None
-    return name
+        hint = f"; scenes: {', '.join(scenes)}" if scenes else ""
+        raise LegionError(f"{err}{hint}") from None
+    return name, False
+
+
+def _scene_names() -> list[str]:
+    try:
+        from legion.compose.scenes import builtin_scenes
+    except ImportError:  # pragma: no cover - compose ships with LEGION
+        return []
+    return list(builtin_scenes())
