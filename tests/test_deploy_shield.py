@@ -251,6 +251,29 @@ def test_tracking_error_stops_the_robot():
     assert shield.filter(command([0.02, 0, 0]), state_at([0.3, 0, 0])) is None
 
 
+def test_a_shield_stop_is_logged_with_its_reason():
+    clock = FakeClock()
+    robot = PointRobot(clock=clock.now)
+
+    def block(n):
+        if n == 5:  # the arm hits something: commands arrive, it no longer follows them
+            robot.blocked = True
+
+    cfg = ShieldConfig(workspace=Box.from_bounds([-1, -1, 0], [1, 1, 1]), max_tracking_error=0.02)
+    dep = Deployment(
+        HoldAgent(block),
+        robot,
+        calibration=IDENTITY,
+        shield=cfg,
+        clock=clock,
+        watchdog=False,
+    )
+    result = dep.run("go")
+    assert result.subtasks[0].status == "stopped"
+    assert "not following" in robot.stops[0][1]
+    assert result.subtasks[0].interventions == {"tracking": 1}
+
+
 # --------------------------------------------------------------------------- the loop's checks
 
 

@@ -391,6 +391,7 @@ class Deployment:
         self._step = 0
         self._counts: Counter[str] = Counter()
         self._orientation: np.ndarray | None = None
+        self._shield_reason: str | None = None
         self._watchdog: Watchdog | _NoWatchdog = _NoWatchdog()
         self.shield = shield_factory(shield, self.loop.period, self._on_intervention)
         self.estop.on_trigger(lambda reason: self._stop(reason, "estop"))
@@ -410,6 +411,8 @@ class Deployment:
 
     def _on_intervention(self, iv: Intervention) -> None:
         self._counts[iv.kind] += 1
+        if iv.action == "stop":
+            self._shield_reason = iv.reason
         self._event("intervention", **iv.to_dict())
 
     def _stop(self, reason: str, source: str) -> None:
@@ -548,7 +551,7 @@ class Deployment:
                 )
             cmd = shield.filter(proposal, obs.state)
             if cmd is None:
-                self._stop("the shield stopped the robot", "shield")
+                self._stop(self._shield_reason or "the shield stopped the robot", "shield")
                 break
             sent = self.robot.send(cmd)
             end = clock.now()

@@ -268,6 +268,11 @@ def braking_distance(step: float, delta: float) -> float:
 class Shield(Protocol):
     """What the runtime needs from a shield (the real one is :class:`SafetyShield`)."""
 
+    @property
+    def target(self) -> np.ndarray | None:
+        """The last target let through (base frame): Sim2Real adds the next step to it."""
+        ...
+
     def start(self, state: RobotState) -> None: ...
 
     def check(self, obs: RobotObservation, now: float, overran: bool) -> str | None: ...

@@ -3,7 +3,8 @@
 :class:`PointRobot` has no physics: its TCP is wherever the last command put it, its camera
 always sees the same objects, and faults can be switched on (frozen timestamps, NaN state).
 It records every command it receives and every stop, so a test can check what reached the
-robot, when.
+robot, when. Faults: :meth:`PointRobot.freeze` (timestamps stop), ``nan_state``, ``blocked``
+(commands arrive, the arm does not move).
 """
 
 from __future__ import annotations
@@ -37,6 +38,8 @@ class PointRobot:
         self.rejected = 0
         self.frozen_at: float | None = None
         self.nan_state = False
+        #: The arm is blocked (in collision, faulted): commands arrive but it does not move.
+        self.blocked = False
         self.success_after: int | None = None
         self._lock = threading.Lock()
 
@@ -67,7 +70,7 @@ class PointRobot:
                 self.rejected += 1
                 return
             self.commands.append((self.clock(), command))
-            if command.is_finite():
+            if command.is_finite() and not self.blocked:
                 self.position = np.array(command.position)
                 self.gripper_opening = float(command.gripper_opening)
 
