@@ -87,7 +87,11 @@ class ExpertPolicy(BasePolicy):
     uses_language = False
 
     def __init__(self) -> None:
+        import warnings
+
         self._experts: dict[str, Any] = {}
+        # Meta-World's experts warn on every large action they clip; the executor clips too.
+        warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")
 
     def _expert(self, env_id: str):
         if env_id not in self._experts:

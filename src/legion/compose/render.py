@@ -65,7 +65,7 @@ class VideoRecorder:
         *,
         width: int = 320,
         height: int = 240,
-        every: int = 4,
+        every: int = 5,
         fps: int = 20,
         camera: str | None = None,
     ) -> None:
@@ -94,13 +94,16 @@ class VideoRecorder:
             renderer = mujoco.Renderer(model, self.height, self.width)
         except Exception as err:  # noqa: BLE001 - GL failures come in many types
             raise RenderUnavailable(f"{INSTALL_HINT} ({type(err).__name__}: {err})") from None
+        # Shadows and reflections double the cost of software rendering for little gain.
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
         if self.camera is None:
             cam = mujoco.MjvCamera()
             cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-            cam.lookat[:] = (0.0, 0.68, 0.12)
-            cam.distance = 1.45
-            cam.azimuth = 90.0
-            cam.elevation = -38.0
+            cam.lookat[:] = (0.0, 0.68, 0.1)
+            cam.distance = 1.75
+            cam.azimuth = 170.0
+            cam.elevation = -45.0
             self._cam = cam
         else:
             self._cam = self.camera
@@ -145,7 +148,7 @@ def plot_timeline(record, path: str | Path) -> Path:
         ) from None
     path = Path(path)
     n = len(record.subtasks)
-    fig, ax = plt.subplots(figsize=(9, 0.55 * n + 1.6))
+    fig, ax = plt.subplots(figsize=(9, 0.55 * n + 1.9))
     for i, s in enumerate(record.subtasks):
         y = n - 1 - i
         colour = "#3a9d5d" if s.success else "#c8423b"
@@ -171,10 +174,21 @@ def plot_timeline(record, path: str | Path) -> Path:
     verdict = "success" if record.success else "failure"
     title = record.command or record.plan or record.scene
     ax.set_title(f"{title!r} on {record.scene} with {record.policy}: {verdict}", fontsize=10)
-    ax.barh([], [], color="#3a9d5d", label="subtask (success)")
-    ax.barh([], [], color="#c8423b", label="subtask (failure)")
-    ax.barh([], [], color="#b9b9b9", label="return home")
-    ax.legend(loc="lower right", fontsize=8, frameon=False)
+    from matplotlib.patches import Patch
+
+    handles = [
+        Patch(color="#3a9d5d", label="subtask, success"),
+        Patch(color="#c8423b", label="subtask, failure"),
+        Patch(color="#b9b9b9", label="return home"),
+    ]
+    ax.legend(
+        handles=handles,
+        loc="upper center",
+        bbox_to_anchor=(0.5, -0.16 if n > 3 else -0.3),
+        ncol=3,
+        fontsize=8,
+        frameon=False,
+    )
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

@@ -34,4 +34,4 @@ coffee:
     coffee-machine: {pos: [-0.02, 0.95, 0.0], jitter: [0.015, 0.005, 0.0]}
     mug:            {pos: [0.12, 0.57, 0.0], jitter: [0.015, 0.015, 0.0]}
   goals:
-    coffee-pull: {pos: [0.10, 0.58, 0.0], jitter: [0.01, 0.01, 0.0]}
+    coffee-pull: {pos: [0.07, 0.57, 0.0], jitter: [0.01, 0.01, 0.0]}
