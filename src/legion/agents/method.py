@@ -11,6 +11,8 @@ update and the bookkeeping; a method changes only what it must through these hoo
 ``auxiliary_loss(batch)``   a scalar added to the SAC loss (e.g. an L2/EWC penalty)
 ``adjust_gradients()``      edit gradients before the optimiser step (A-GEM, PackNet)
 ``after_update(batch)``     after each optimiser step (e.g. train an encoder every N steps)
+``replay_config(cfg, st)``  the replay settings the buffer is built from (reservoir, 50 % cap)
+``act(obs, task_id, det)``  actions for a batch, training and evaluation (PackNet's task masks)
 ==========================  ==================================================================
 
 plus two switches, ``reset_optimizer`` (re-create Adam at each task switch, as the paper does)
@@ -28,7 +30,8 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import torch
 
 if TYPE_CHECKING:
-    from legion.replay import TorchBatch
+    from legion.replay import ReplayConfig, TorchBatch
+    from legion.tasks.streams import Stream
     from legion.train.lifelong import Learner
 
 
@@ -80,6 +83,15 @@ class Method:
 
     def after_update(self, batch: TorchBatch) -> None:
         pass
+
+    def replay_config(self, cfg: ReplayConfig, stream: Stream) -> ReplayConfig:
+        """The replay settings the learner builds its buffer from (called before ``setup``)."""
+        return cfg
+
+    def act(self, obs: torch.Tensor, task_id: torch.Tensor, deterministic: bool) -> torch.Tensor:
+        """Actions for a batch of observations of the given tasks (rows may mix tasks)."""
+        assert self.learner is not None
+        return self.learner.sac.act(obs, self.context(obs, task_id), deterministic)
 
     def state_dict(self) -> dict[str, Any]:
         """Tensors and JSON-safe values only (checkpoints never pickle)."""

@@ -10,10 +10,22 @@ from pathlib import Path
 RESUME_FREE_KEYS = {"progress", "threads", "tensorboard", "device"}
 
 
+#: Placeholder in the epilog, replaced by the agent list only when the help is printed
+#: (listing the agents imports torch, which ``legion --help`` should not pay for).
+AGENTS_MARK = "@AGENTS@"
+
+
 def _agents_help() -> str:
     from legion.agents import METHODS
 
     return "\n".join(f"  {name:<16}{cls.help}" for name, cls in sorted(METHODS.items()))
+
+
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    def add_text(self, text: str | None) -> None:
+        if text and AGENTS_MARK in text:
+            text = text.replace(AGENTS_MARK, _agents_help())
+        super().add_text(text)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -22,11 +34,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="train a lifelong run (or resume one)",
         description="Train an agent on a task stream; every run writes a self-describing "
         "folder (config, logs, curves, success matrix, metrics, checkpoints, report).",
-        epilog="agents (--agent NAME or agent=NAME):\n"
-        "(see `legion train --list-agents`)\n\n"
+        epilog=f"agents (--agent NAME or agent=NAME):\n{AGENTS_MARK}\n\n"
         "overrides are key=value pairs, e.g. steps_per_task=20000 sac.batch_size=256 "
         "replay.policy=fifo; `legion train --help-config` lists every key.",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides")
     p.add_argument("--preset", default="quick", help="paper, quick (default) or smoke")

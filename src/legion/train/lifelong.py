@@ -85,10 +85,11 @@ class Learner:
         self.method: Method = make_method(cfg.agent)
         ctx_dim = self.method.context_dim(self.obs_dim, len(self.tasks))
         self.sac = SAC(self.obs_dim, ACTION_DIM, ctx_dim, len(self.tasks), cfg.sac, self.device)
-        self.buffer = cfg.replay.build(self.obs_dim, ACTION_DIM, seed=cfg.seed)
-        if cfg.replay.policy == "perfect-memory" and cfg.replay.capacity < self.stream.total_steps:
+        replay = self.method.replay_config(cfg.replay, self.stream)
+        self.buffer = replay.build(self.obs_dim, ACTION_DIM, seed=cfg.seed)
+        if replay.policy == "perfect-memory" and replay.capacity < self.stream.total_steps:
             raise LegionError(
-                f"replay.capacity={cfg.replay.capacity:,} is smaller than the stream's "
+                f"replay.capacity={replay.capacity:,} is smaller than the stream's "
                 f"{self.stream.total_steps:,} steps: perfect memory must keep every transition"
             )
         self.method.setup(self)
@@ -129,9 +130,7 @@ class Learner:
     def act(self, obs: np.ndarray, task_index: np.ndarray, deterministic: bool) -> np.ndarray:
         """Actions for a batch of observations of the given tasks (indices into ``tasks``)."""
         o = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
-        tid = self._tid(task_index)
-        ctx = self.method.context(o, tid)
-        return self.sac.act(o, ctx, deterministic).cpu().numpy()
+        return self.method.act(o, self._tid(task_index), deterministic).cpu().numpy()
 
     def evaluate(self) -> EvalResult:
         t0 = time.perf_counter()
