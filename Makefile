@@ -15,15 +15,15 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/legion tasks --stream easy-to-hard
-	$(BIN)/legion check-env reach --episodes 5
+	$(BIN)/legion check-env reach --episodes 3
+	$(BIN)/legion train --preset quick --out runs/quick-$(shell date +%Y%m%d-%H%M%S)
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/ruff format --check src tests benchmarks
 
 test: $(STAMP) lint
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -m "not slow"
 
 test-slow: $(STAMP)
 	$(BIN)/pytest -q -m slow
@@ -34,6 +34,7 @@ format: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/env_throughput.py
+	$(BIN)/python benchmarks/learner_throughput.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info src/*.egg-info

@@ -18,6 +18,7 @@ import copy
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -57,7 +58,9 @@ class SACConfig:
     log_std_max: float = 2.0
     """Upper bound of the actor's log standard deviation."""
     bf16: bool = False
-    """Run forward and backward passes under bfloat16 autocast (AMX on recent Xeons)."""
+    """Run forward and backward passes under bfloat16 autocast (AVX512-BF16/AMX CPUs, GPUs)."""
+    normalize_obs: bool = True
+    """Map observation positions from the robot's workspace onto [-1, 1] (a fixed map)."""
 
 
 class SAC:
@@ -71,10 +74,18 @@ class SAC:
         n_tasks: int = 1,
         config: SACConfig | None = None,
         device: str | torch.device = "cpu",
+        obs_normalizer: tuple[Any, Any] | None = None,
     ) -> None:
+        """``obs_normalizer``: ``(shift, scale)`` applied as ``(obs - shift) / scale`` when
+        ``config.normalize_obs`` (see :func:`legion.tasks.env.obs_normalizer`)."""
         self.cfg = cfg = config or SACConfig()
         self.obs_dim, self.action_dim, self.context_dim = obs_dim, action_dim, context_dim
         self.device = torch.device(device)
+        shift, scale = obs_normalizer if obs_normalizer is not None else (0.0, 1.0)
+        if not cfg.normalize_obs:
+            shift, scale = 0.0, 1.0
+        self.obs_shift = torch.as_tensor(shift, dtype=torch.float32, device=self.device)
+        self.obs_scale = torch.as_tensor(scale, dtype=torch.float32, device=self.device)
         in_dim = obs_dim + context_dim
         net = dict(hidden=cfg.hidden, layers=cfg.layers, style=cfg.style)
         self.actor = EnsembleMLP(in_dim, 2 * action_dim, ensemble=1, **net).to(self.device)
@@ -117,6 +128,11 @@ class SAC:
 
     # ------------------------------------------------------------------ policy
 
+    def inputs(self, obs: torch.Tensor, context: torch.Tensor | None) -> torch.Tensor:
+        """The networks' input: the normalised observation, then the context."""
+        x = (obs - self.obs_shift) / self.obs_scale
+        return x if context is None else torch.cat([x, context], dim=-1)
+
     def _dist(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         mu, log_std = self.actor(x)[0].chunk(2, dim=-1)
         # squash log σ smoothly into [min, max] (as the authors' code does)
@@ -139,7 +155,7 @@ class SAC:
         self, obs: torch.Tensor, context: torch.Tensor | None, deterministic: bool
     ) -> torch.Tensor:
         """Actions for a batch of observations: tanh(μ) if ``deterministic``, else a sample."""
-        x = obs if context is None else torch.cat([obs, context], dim=-1)
+        x = self.inputs(obs, context)
         with self._autocast():
             a = torch.tanh(self._dist(x)[0]) if deterministic else self.sample_action(x)[0]
         return a.float()
@@ -167,8 +183,8 @@ class SAC:
         next_context: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """The three SAC losses on one batch (each touches only its own parameters)."""
-        x = obs if context is None else torch.cat([obs, context], -1)
-        nx = next_obs if next_context is None else torch.cat([next_obs, next_context], -1)
+        x = self.inputs(obs, context)
+        nx = self.inputs(next_obs, next_context)
         log_alpha = self.log_alpha if self.log_alpha.numel() == 1 else self.log_alpha[task_id]
         alpha = log_alpha.detach().exp()
         with self._autocast():

@@ -57,6 +57,33 @@ def check_layout_mode(name: str) -> str:
     return name
 
 
+#: Meta-World's hand workspace (``SawyerXYZEnv._HAND_SPACE``): object, goal and hand positions
+#: all lie in or near it.
+WORKSPACE_LOW = np.array([-0.525, 0.348, -0.0525])
+WORKSPACE_HIGH = np.array([0.525, 1.025, 0.7])
+#: Where the xyz positions sit in the 39-d observation (hand, object 1, object 2, the same
+#: three in the previous frame, goal); the rest are gripper openings and quaternions.
+FULL39_POSITIONS = (0, 4, 11, 18, 22, 29, 36)
+
+
+def obs_normalizer(obs_layout: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(shift, scale)`` such that ``(obs - shift) / scale`` maps every position coordinate
+    of the layout from Meta-World's workspace onto [-1, 1] (other entries unchanged).
+
+    The map is fixed and the same for every task, so it cannot drift as a lifelong run moves
+    from task to task (unlike running statistics).
+    """
+    centre = (WORKSPACE_HIGH + WORKSPACE_LOW) / 2
+    half = (WORKSPACE_HIGH - WORKSPACE_LOW) / 2
+    shift, scale = np.zeros(39), np.ones(39)
+    for i in FULL39_POSITIONS:
+        shift[i : i + 3], scale[i : i + 3] = centre, half
+    return (
+        select_obs(shift, check_obs_layout(obs_layout)).astype(np.float32),
+        select_obs(scale, obs_layout).astype(np.float32),
+    )
+
+
 def select_obs(full: np.ndarray, obs_layout: str) -> np.ndarray:
     """The observation of ``obs_layout`` taken from Meta-World's 39-d one (last axis)."""
     if obs_layout == "paper12":

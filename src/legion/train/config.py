@@ -15,6 +15,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
+from legion.agents.legion import LegionConfig
 from legion.agents.sac import SACConfig
 from legion.errors import LegionError, closest
 from legion.replay import ReplayConfig
@@ -28,7 +29,7 @@ class TrainConfig:
     """Env steps spent on each task."""
     loops: int = 0
     """Repetitions of the stream (0: the stream's default, 3 for few-shot, else 1)."""
-    agent: str = "finetune"
+    agent: str = "legion"
     """Continual-learning method (``legion train --help`` lists them)."""
     seed: int = 0
     """Seed of everything: layouts, networks, replay sampling, exploration."""
@@ -60,6 +61,7 @@ class TrainConfig:
     """Also write TensorBoard event files."""
     sac: SACConfig = field(default_factory=SACConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
+    legion: LegionConfig = field(default_factory=LegionConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -69,7 +71,8 @@ class TrainConfig:
         data = dict(data)
         sac = SACConfig(**data.pop("sac", {}))
         replay = ReplayConfig(**data.pop("replay", {}))
-        return cls(**data, sac=sac, replay=replay)
+        legion = LegionConfig.from_dict(data.pop("legion", {}))
+        return cls(**data, sac=sac, replay=replay, legion=legion)
 
 
 PAPER_SAC = SACConfig(hidden=300, layers=4, style="paper", batch_size=512)
@@ -95,6 +98,15 @@ PRESETS: dict[str, dict[str, Any]] = {
         "eval_episodes": 10,
         "checkpoint_every": 20_000,
         "sac": {"hidden": 256, "layers": 2, "style": "relu", "batch_size": 128},
+        "legion": {
+            "encoder_hidden": 256,
+            "encoder_layers": 2,
+            "decoder_hidden": 256,
+            "decoder_layers": 2,
+            "upstream_every": 10,
+            "first_fit_step": 5_000,
+            "refit_every": 10_000,
+        },
     },
     "smoke": {
         "stream": "reach,drawer-close",
@@ -106,6 +118,15 @@ PRESETS: dict[str, dict[str, Any]] = {
         "checkpoint_every": 600,
         "log_every": 150,
         "sac": {"hidden": 64, "layers": 2, "style": "relu", "batch_size": 64},
+        "legion": {
+            "encoder_hidden": 64,
+            "decoder_hidden": 64,
+            "decoder_layers": 2,
+            "upstream_every": 5,
+            "first_fit_step": 500,
+            "refit_every": 500,
+            "refit_samples": 600,
+        },
     },
 }
 PRESET_HELP = {

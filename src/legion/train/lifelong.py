@@ -32,7 +32,7 @@ from legion.agents.sac import SAC, STAT_NAMES
 from legion.errors import LegionError
 from legion.replay import Batch
 from legion.tasks.catalogue import load_catalogue
-from legion.tasks.env import OBS_LAYOUTS, NonFiniteObservation, TaskEnv
+from legion.tasks.env import OBS_LAYOUTS, NonFiniteObservation, TaskEnv, obs_normalizer
 from legion.tasks.evaluate import EvalResult, Evaluator
 from legion.tasks.streams import Stream, parse_stream
 from legion.train.checkpoint import CheckpointWriter, latest_checkpoint, load_checkpoint
@@ -84,7 +84,15 @@ class Learner:
         torch.manual_seed(cfg.seed)
         self.method: Method = make_method(cfg.agent)
         ctx_dim = self.method.context_dim(self.obs_dim, len(self.tasks))
-        self.sac = SAC(self.obs_dim, ACTION_DIM, ctx_dim, len(self.tasks), cfg.sac, self.device)
+        self.sac = SAC(
+            self.obs_dim,
+            ACTION_DIM,
+            ctx_dim,
+            len(self.tasks),
+            cfg.sac,
+            self.device,
+            obs_normalizer=obs_normalizer(cfg.obs_layout),
+        )
         replay = self.method.replay_config(cfg.replay, self.stream)
         self.buffer = replay.build(self.obs_dim, ACTION_DIM, seed=cfg.seed)
         if replay.policy == "perfect-memory" and replay.capacity < self.stream.total_steps:
