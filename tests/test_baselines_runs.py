@@ -25,6 +25,7 @@ SMALL = [
     "steps_per_task=300",
     "warmup_steps=100",
     "eval_every=300",
+    "eval_episodes=1",
     "checkpoint_every=150",
     "log_every=150",
     "threads=1",
@@ -178,8 +179,13 @@ def test_packnet_run_leaves_the_first_tasks_weights_bit_identical(tmp_path, monk
     assert torch.equal(acts, pack.acts_before)
 
 
-def test_cli_lists_every_baseline():
-    listed = cli("train", "--list-agents").stdout
-    helped = cli("train", "--help").stdout
+def test_cli_lists_every_baseline(capsys):
+    from legion.cli import main
+
+    assert main(["train", "--list-agents"]) == 0
+    listed = capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    helped = capsys.readouterr().out
     for agent in AGENTS:
         assert f"  {agent} " in listed and f"  {agent} " in helped
