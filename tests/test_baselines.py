@@ -39,7 +39,10 @@ def make(method, n_tasks=2, visits=None, steps_per_task=100, per_task=400, seed=
     """``method`` set up on a small SAC, with ``per_task`` random transitions of each task."""
     torch.manual_seed(seed)
     ctx = method.context_dim(OBS, n_tasks)
-    sac = SAC(OBS, ACT, ctx, n_tasks, SACConfig(hidden=16, batch_size=32))
+    normalizer = (np.full(OBS, 0.5), np.full(OBS, 2.0))  # a fixed input map, as in runs
+    sac = SAC(
+        OBS, ACT, ctx, n_tasks, SACConfig(hidden=16, batch_size=32), obs_normalizer=normalizer
+    )
     buffer = ReplayConfig(capacity=100_000).build(OBS, ACT, seed=seed)
     rng = np.random.default_rng(seed)
     for t in range(n_tasks):
@@ -228,6 +231,15 @@ def test_ewc_fisher_equals_per_sample_autograd():
         assert set(got) == set(want)
         for n in got:
             torch.testing.assert_close(got[n], want[n], rtol=1e-4, atol=1e-7, msg=n)
+    # on a batch, the Fisher is taken at the networks' inputs (normalised obs + one-hot)
+    b = batch_of(learner, 1, n=5)
+    tid = b.task.long()
+    x = sac.inputs(b.obs, ewc.context(b.obs, tid))
+    sums = ewc.fisher_sums(b.obs, b.action, tid)
+    for n, f in ewc.actor_fisher(x).items():
+        assert torch.equal(sums[f"actor.{n}"], f), n
+    for n, f in ewc.critic_fisher(torch.cat([x, b.action], -1)).items():
+        assert torch.equal(sums[f"critic.{n}"], f), n
 
 
 # ---------------------------------------------------------------------------- PackNet

@@ -78,8 +78,7 @@ class EWC(L2):
         assert self.learner is not None
         sac = self.learner.sac
         ctx = self.context(obs, task_id)
-        # the networks' input exactly as SAC forms it
-        x = sac.inputs(obs, ctx) if hasattr(sac, "inputs") else torch.cat([obs, ctx], -1)
+        x = sac.inputs(obs, ctx)  # the networks' input, exactly as SAC forms it
         out = {f"actor.{n}": f for n, f in self.actor_fisher(x).items()}
         if self.regularize_critic:
             critic = self.critic_fisher(torch.cat([x, action], -1))
