@@ -45,7 +45,7 @@ def read_csv(path):
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("runs") / "smoke"
-    cfg = resolve_config("smoke", ["progress=false", "threads=1"])
+    cfg = resolve_config("smoke", ["agent=finetune", "progress=false", "threads=1"])
     summary = Learner(cfg, out).train()
     return out, summary
 

@@ -1,4 +1,5 @@
-"""``legion knowledge``: fit and inspect the knowledge space on a file of latents.
+"""``legion knowledge``: fit and inspect the knowledge space on a file of latents, or show the
+knowledge space a training run recorded.
 
 Imports nothing heavy at import time; NumPy and the model load inside the handlers.
 """
@@ -46,6 +47,16 @@ def register(subparsers: Any) -> None:
     fit.add_argument("--seed", type=int, help="random seed (default 0)")
     fit.add_argument("--save", metavar="PATH", help="also write the fitted model to PATH (.npz)")
     fit.set_defaults(func=run_fit)
+    show = sub.add_parser(
+        "show",
+        help="print the knowledge space of a training run (RUN_DIR/knowledge)",
+        description="Print the knowledge space a LEGION run recorded at its latest refit: "
+        "component -> tasks it holds, weight; each task's component and purity; the number "
+        "of components after every loop of the stream.",
+    )
+    show.add_argument("run_dir", metavar="RUN_DIR", help="a run folder")
+    show.add_argument("--format", choices=("text", "json"), default="text", help="output format")
+    show.set_defaults(func=run_show)
 
 
 def _print_help(parser: argparse.ArgumentParser) -> int:
@@ -140,3 +151,66 @@ def _print_text(report: dict[str, Any], history: list[dict[str, Any]]) -> None:
     assign = report["assignments"]
     for a in range(0, len(assign), 30):
         out.write(" ".join(str(v) for v in assign[a : a + 30]) + "\n")
+
+
+def read_run_record(run_dir: Any) -> dict[str, Any]:
+    """The latest refit of a run's knowledge record (``RUN_DIR/knowledge/refit-*.json``) with
+    the step each component was first seen and the loops summary; plain JSON parsing only."""
+    from pathlib import Path
+
+    from legion.errors import LegionError
+
+    folder = Path(run_dir) / "knowledge"
+    refits = sorted(folder.glob("refit-*.json")) if folder.is_dir() else []
+    if not refits:
+        raise LegionError(
+            f"{run_dir} has no knowledge record ({folder}/refit-*.json): it is not a LEGION run "
+            "or it stopped before the first knowledge-space fit"
+        )
+    born: dict[int, int] = {}
+    latest: dict[str, Any] = {}
+    for path in refits:
+        try:
+            latest = json.loads(path.read_text())
+        except json.JSONDecodeError as err:
+            raise LegionError(f"{path}: not valid JSON ({err})") from None
+        for comp in latest.get("components", []):
+            born.setdefault(int(comp["id"]), int(latest["step"]))
+    for comp in latest.get("components", []):
+        comp["born"] = born[int(comp["id"])]
+    loops_file = folder / "loops.json"
+    latest["loops"] = json.loads(loops_file.read_text())["loops"] if loops_file.exists() else []
+    latest["n_refits"] = len(refits)
+    return latest
+
+
+def run_show(args: argparse.Namespace) -> int:
+    """Handler of ``legion knowledge show``."""
+    rec = read_run_record(args.run_dir)
+    if args.format == "json":
+        json.dump(rec, sys.stdout)
+        sys.stdout.write("\n")
+        return 0
+    out = sys.stdout
+    out.write(
+        f"{args.run_dir}: K = {rec['n_components']} components after refit {rec['n_refits']} "
+        f"at step {rec['step']:,} (task {rec.get('task')}, loop {int(rec.get('loop', 0)) + 1})\n"
+    )
+    out.write(
+        f"{'component':>9}  {'id':>4}  {'weight':>7}  {'born':>9}  tasks (share of its latents)\n"
+    )
+    for c in rec["components"]:
+        held = ", ".join(f"{t} {v:.2f}" for t, v in c["tasks"].items()) or "-"
+        out.write(f"{c['index']:>9}  {c['id']:>4}  {c['weight']:7.4f}  {c['born']:>9,}  {held}\n")
+    out.write("task purity (share of its latents in components it dominates):\n")
+    for task, t in rec["tasks"].items():
+        out.write(
+            f"  {task}: {t['purity']:.2f}, main component {t['component_id']} "
+            f"({t['share_main']:.2f} of its latents)\n"
+        )
+    for entry in rec["loops"]:
+        out.write(
+            f"after loop {entry['loop'] + 1} (step {entry['step']:,}): "
+            f"K = {entry['n_components']}\n"
+        )
+    return 0

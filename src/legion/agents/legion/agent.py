@@ -1,0 +1,608 @@
+"""The LEGION agent as a method of the lifelong learner (``--agent legion``).
+
+Upstream, a task encoder q(z | s, I) conditioned on the task's language embedding, a language
+decoder and a dynamics decoder trained with eq. (12) on their own schedule and optimiser; a
+Dirichlet-process knowledge space refit on the encoder's latents on another schedule and held
+fixed in between (alternating optimisation), whose components the KL of eq. (11) pulls the
+latents towards. Downstream, the learner's SAC with actor and critics on concat(s, z),
+per-task temperatures and optimisers re-created at every task switch.
+
+Hooks used (:mod:`legion.agents.method`): ``context`` returns z for every SAC batch (one
+encoder pass over concat(obs, next_obs), under ``no_grad`` when z is detached) and for every
+action; ``after_update`` runs the encoder/decoder update every ``upstream_every`` env steps
+and the knowledge-space refits; ``on_task_start`` re-creates the upstream optimiser and
+restarts the refit schedule; ``on_task_end`` compares the z modes and records the loops.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+
+from legion.agents.legion.config import Z_MODES, LegionConfig
+from legion.agents.legion.model import UpstreamModel, gaussian_log_scores
+from legion.agents.legion.record import KnowledgeRecord, summarize_refit, trim_csv
+from legion.agents.method import Method, TaskVisit, register
+
+if TYPE_CHECKING:
+    from legion.replay import TorchBatch
+    from legion.train.lifelong import Learner
+
+#: Columns of ``upstream.csv`` (averages over the upstream updates since the previous row).
+UPSTREAM_FIELDS = ["step", "task", "loss", "dyn", "embed", "kl", "z_std", "mu_norm", "updates"]
+ZMODE_FIELDS = ["step", "loop", "position", "trained_task", "z_mode", "eval_task", "success"]
+
+
+@register
+class Legion(Method):
+    """LEGION: language-conditioned task encoder, generative modules and a knowledge-space
+    KL driving a z-conditioned SAC (paper, Fig. 5a; eqs. (11)–(12))."""
+
+    name = "legion"
+    help = "LEGION: task encoder + decoders + DPMM knowledge space, SAC on concat(s, z)"
+    reset_optimizer = True
+    reset_buffer = False
+
+    def __init__(self, config: LegionConfig | None = None) -> None:
+        super().__init__()
+        self._given = config
+        self.cfg: LegionConfig = config or LegionConfig()
+        self.model: UpstreamModel | None = None
+        self.dpmm = None
+        self._components: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+        self._forced_mode: str | None = None
+        self._next_ctx: torch.Tensor | None = None
+        # schedule state (checkpointed)
+        self._upstream_block = -1
+        self._next_fit = 0
+        self.n_upstream = 0
+        self.n_refits = 0
+        self.z_mode_rows: list[dict[str, Any]] = []
+        self.loops: list[dict[str, Any]] = []
+        self.last_refit: dict[str, Any] | None = None
+
+    # ------------------------------------------------------------------ construction
+
+    def context_dim(self, obs_dim: int, n_tasks: int) -> int:
+        self.obs_dim, self.n_tasks = obs_dim, n_tasks
+        self._sized = self.cfg.z_dim
+        return self.cfg.z_dim
+
+    def setup(self, learner: Learner) -> None:
+        from legion.agents.sac import SAC
+        from legion.knowledge import DPMM
+
+        super().setup(learner)
+        if self._given is None:
+            self.cfg = getattr(learner.cfg, "legion", None) or LegionConfig()
+        cfg = self.cfg
+        sac = learner.sac
+        if cfg.z_dim != self._sized:
+            # the networks were sized before the method saw the run's config
+            extra = {}
+            if hasattr(sac, "obs_shift"):
+                extra["obs_normalizer"] = (sac.obs_shift.cpu(), sac.obs_scale.cpu())
+            learner.sac = sac = SAC(
+                sac.obs_dim,
+                sac.action_dim,
+                cfg.z_dim,
+                self.n_tasks,
+                sac.cfg,
+                learner.device,
+                **extra,
+            )
+        self.device = learner.device
+        self.tasks = list(learner.tasks)
+        side = self._side_table(learner)
+        self.model = UpstreamModel(
+            sac.obs_dim, sac.action_dim, side, cfg, obs_map=_workspace_map(learner.cfg.obs_layout)
+        ).to(self.device)
+        self.optimizer = self._make_optimizer()
+        self.dpmm = DPMM(cfg.dpmm) if cfg.knowledge_space else None
+        if not cfg.detach_z:
+            sac.add_parameters(self.model.encoder_parameters())
+        self._stats = torch.zeros(6, device=self.device)
+        self._n_stats = 0
+
+    def _side_table(self, learner: Learner) -> torch.Tensor:
+        cfg = self.cfg
+        if cfg.task_input == "onehot":
+            table = np.eye(len(self.tasks), dtype=np.float32)
+        else:
+            from legion.language import task_vectors
+
+            table = task_vectors(
+                self.tasks,
+                learner.catalogue,
+                encoder=cfg.language_encoder,
+                mode=cfg.language_mode,
+            )
+        return torch.as_tensor(table, dtype=torch.float32, device=self.device)
+
+    def _make_optimizer(self) -> torch.optim.Optimizer:
+        assert self.model is not None
+        params = self.model.encoder_parameters() + self.model.decoder_parameters()
+        fused = self.device.type in ("cpu", "cuda")
+        return torch.optim.Adam(params, lr=self.cfg.upstream_lr, fused=fused)
+
+    def describe(self) -> dict[str, Any]:
+        cfg = self.cfg
+        n_params = 0
+        if self.model is not None:
+            n_params = sum(
+                p.numel() for p in self.model.encoder_parameters() + self.model.decoder_parameters()
+            )
+        return {
+            **super().describe(),
+            "parts": cfg.parts(),
+            "off": cfg.parts_off(),
+            "z_dim": cfg.z_dim,
+            "z_mode": cfg.z_mode,
+            "eval_z_mode": cfg.eval_z_mode,
+            "detach_z": cfg.detach_z,
+            "upstream_parameters": n_params,
+        }
+
+    # ------------------------------------------------------------------ context
+
+    def act(self, obs: torch.Tensor, task_id: torch.Tensor, deterministic: bool) -> torch.Tensor:
+        """Actions: deterministic ones (evaluation) use ``eval_z_mode``, sampled ones
+        (training) ``z_mode``."""
+        assert self.learner is not None
+        mode = self.cfg.eval_z_mode if deterministic else self.cfg.z_mode
+        with torch.no_grad():
+            z = self.latent(obs, task_id, self._forced_mode or mode)
+        return self.learner.sac.act(obs, z, deterministic)
+
+    def context(self, obs: torch.Tensor, task_id: torch.Tensor) -> torch.Tensor:
+        tb = getattr(self.learner, "_tbatch", None)
+        if tb is not None and obs is tb.obs:
+            # the SAC batch: one encoder pass over concat(obs, next_obs)
+            n = obs.shape[0]
+            x = torch.cat([obs, tb.next_obs])
+            t = torch.cat([task_id, task_id])
+            with torch.set_grad_enabled(not self.cfg.detach_z):
+                z = self.latent(x, t, self.cfg.z_mode)
+            self._next_ctx = z[n:]
+            return z[:n]
+        if tb is not None and obs is tb.next_obs and self._next_ctx is not None:
+            z, self._next_ctx = self._next_ctx, None
+            return z
+        with torch.no_grad():
+            return self.latent(obs, task_id, self._forced_mode or self.cfg.z_mode)
+
+    def latent(self, obs: torch.Tensor, task_id: torch.Tensor, mode: str) -> torch.Tensor:
+        """z for observations of the given tasks: ``sample`` (reparameterised), ``mean``, or
+        ``recall`` (the mean of the component most responsible for the encoder's mean; the
+        mean itself before the first fit)."""
+        assert self.model is not None
+        mu, logvar = self.model.encode(obs, task_id)
+        return self._finish(mu, logvar, mode)
+
+    def latent_from_side(self, obs: torch.Tensor, side: torch.Tensor, mode: str) -> torch.Tensor:
+        """z for observations with explicit side-information rows (an instruction embedded at
+        run time, deployment) instead of task ids."""
+        assert self.model is not None
+        mu, logvar = self.model.encode_side(obs, side)
+        return self._finish(mu, logvar, mode)
+
+    def _finish(self, mu: torch.Tensor, logvar: torch.Tensor, mode: str) -> torch.Tensor:
+        if mode == "sample":
+            return UpstreamModel.reparameterize(mu, logvar)
+        if mode == "recall" and self._components is not None:
+            return self.recall(mu)
+        return mu
+
+    def recall(self, z: torch.Tensor) -> torch.Tensor:
+        """Snap each row to the mean of its most responsible knowledge component."""
+        assert self._components is not None
+        means, covs, log_w = self._components
+        k = gaussian_log_scores(z.detach(), means, covs, log_w).argmax(1)
+        return means[k]
+
+    # ------------------------------------------------------------------ schedule
+
+    def on_task_start(self, visit: TaskVisit) -> None:
+        self.optimizer = self._make_optimizer()
+        self._next_fit = self.cfg.first_fit_step
+
+    def after_update(self, batch: TorchBatch) -> None:
+        learner = self.learner
+        assert learner is not None
+        g = learner.pos.global_step
+        block = g // self.cfg.upstream_every
+        if block != self._upstream_block:
+            self._upstream_block = block
+            self.upstream_update(batch)
+        if self.dpmm is not None and learner.pos.step >= self._next_fit:
+            self.refit()
+            while self._next_fit <= learner.pos.step:
+                self._next_fit += self.cfg.refit_every
+        if g % learner.cfg.log_every == 0:
+            self._flush_upstream(g)
+
+    # ------------------------------------------------------------------ upstream training
+
+    def _responsibilities(self, z: torch.Tensor) -> torch.Tensor:
+        assert self.dpmm is not None
+        p = self.dpmm.predict_proba(z.detach().double().cpu().numpy())
+        if self.cfg.assignment == "hard":
+            p = np.eye(p.shape[1])[p.argmax(1)]
+        return torch.as_tensor(p, dtype=z.dtype, device=z.device)
+
+    def upstream_losses(
+        self,
+        obs: torch.Tensor,
+        action: torch.Tensor,
+        next_obs: torch.Tensor,
+        task_id: torch.Tensor,
+        eps: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """The terms of eq. (12) on a batch, against the current knowledge space."""
+        assert self.model is not None
+        comps = None if self._components is None else self._components[:2]
+        return self.model.losses(
+            obs,
+            action,
+            next_obs,
+            task_id,
+            components=comps,
+            responsibilities=self._responsibilities,
+            eps=eps,
+        )
+
+    def upstream_update(self, batch: TorchBatch) -> dict[str, torch.Tensor]:
+        """One gradient step of the encoder and decoders (the knowledge space held fixed)."""
+        assert self.model is not None and self.learner is not None
+        n = self.cfg.upstream_batch_size
+        if n:
+            batch = self.learner.buffer.sample(n, record=False).to_torch(self.device)
+        tid = batch.task.long()
+        if self.cfg.obs_norm == "running":
+            self.model.norm.update(torch.cat([batch.obs, batch.next_obs]))
+        out = self.upstream_losses(batch.obs, batch.action, batch.next_obs, tid)
+        self.optimizer.zero_grad(set_to_none=True)
+        out["total"].backward()
+        self.optimizer.step()
+        self._stats += torch.stack(
+            [out[k].detach() for k in ("total", "dyn", "embed", "kl", "z_std", "mu_norm")]
+        )
+        self._n_stats += 1
+        self.n_upstream += 1
+        return out
+
+    def _flush_upstream(self, step: int) -> None:
+        if self._n_stats == 0:
+            return
+        learner = self.learner
+        assert learner is not None
+        mean = (self._stats / self._n_stats).tolist()
+        if not all(np.isfinite(mean)):
+            from legion.train.lifelong import NonFiniteError
+
+            bad = UPSTREAM_FIELDS[2 + int(np.flatnonzero(~np.isfinite(mean))[0])]
+            raise NonFiniteError(
+                f"non-finite upstream {bad} loss at env step {step:,} (task "
+                f"{self._visit().task!r}); the run stopped, its last checkpoint is intact"
+            )
+        path = learner.run.path / "upstream.csv"
+        new = not path.exists()
+        with open(path, "a", newline="") as f:
+            w = csv.writer(f)
+            if new:
+                w.writerow(UPSTREAM_FIELDS)
+            w.writerow([step, self._visit().task] + [f"{v:.6g}" for v in mean] + [self._n_stats])
+        self._stats.zero_()
+        self._n_stats = 0
+
+    def _visit(self) -> TaskVisit:
+        learner = self.learner
+        assert learner is not None
+        return learner.schedule[min(learner.pos.visit, len(learner.schedule) - 1)]
+
+    # ------------------------------------------------------------------ knowledge space
+
+    @torch.no_grad()
+    def sample_latents(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """``n`` transitions drawn uniformly from the buffer and the encoder's sampled latents
+        of them: (z (n, D) float64, task index (n,))."""
+        assert self.model is not None and self.learner is not None
+        b = self.learner.buffer.sample_uniform(n)
+        obs = torch.as_tensor(b.obs, device=self.device)
+        tid = torch.as_tensor(b.task, dtype=torch.long, device=self.device)
+        z = self.latent(obs, tid, "sample")
+        return z.double().cpu().numpy(), b.task.astype(np.int64)
+
+    def refit(self) -> dict[str, Any]:
+        """Refit the knowledge space on latents of the current encoder (warm start)."""
+        assert self.dpmm is not None and self.learner is not None
+        cfg, learner = self.cfg, self.learner
+        t0 = time.perf_counter()
+        z, task = self.sample_latents(cfg.refit_samples)
+        recall = self._recall_before_refit(z, task)
+        if cfg.memo == "task":
+            for t in np.unique(task):
+                rows = task == t
+                key = self.tasks[int(t)]
+                if rows.sum() < cfg.refit_min_points and (
+                    self.dpmm.is_fitted and key in self.dpmm.batches
+                ):
+                    continue
+                self.dpmm.partial_fit(z[rows], batch=key)
+        else:
+            self.dpmm.partial_fit(z, batch="buffer")
+        self._cache_components()
+        self.n_refits += 1
+        seconds = time.perf_counter() - t0
+        visit = self._visit()
+        step = learner.pos.global_step
+        summary = summarize_refit(self.dpmm, z, task, self.tasks)
+        meta = {
+            "visit": learner.pos.visit,
+            "loop": visit.loop,
+            "position": visit.position,
+            "task": visit.task,
+            "step_in_task": learner.pos.step,
+            "refit": self.n_refits,
+            "seconds": seconds,
+            "memo_batches": [str(k) for k in self.dpmm.batches],
+            "recall_before_refit": recall,
+            "parts": cfg.parts(),
+            "off": cfg.parts_off(),
+        }
+        KnowledgeRecord(learner.run.path).write_refit(
+            step, meta, summary, self.dpmm, z, task, self.tasks, cfg.record_per_task
+        )
+        purity = ", ".join(f"{t} {v['purity']:.2f}" for t, v in summary["tasks"].items())
+        learner.run.log(
+            f"knowledge space refit at step {step:,}: K = {summary['n_components']} "
+            f"components; purity {purity} ({seconds:.2f} s)"
+        )
+        self.last_refit = {
+            "step": step,
+            "n_components": summary["n_components"],
+            "task_components": {t: v["component_id"] for t, v in summary["tasks"].items()},
+            "component_ids": [c["id"] for c in summary["components"]],
+            "owners": {
+                str(c["id"]): next(iter(c["tasks"])) for c in summary["components"] if c["tasks"]
+            },
+        }
+        return summary
+
+    def _recall_before_refit(self, z: np.ndarray, task: np.ndarray) -> dict[str, float]:
+        """For every task in the sample, the share of its new latents that the knowledge
+        space *before* this refit assigns to components that task held at the previous refit
+        (1.0: the task's knowledge is recalled; 0.0 for a task seen for the first time)."""
+        if self.dpmm is None or not self.dpmm.is_fitted or self.last_refit is None:
+            return {}
+        owners = self.last_refit.get("owners", {})
+        ids = self.dpmm.component_ids_[self.dpmm.predict(z)]
+        out = {}
+        for t in np.unique(task):
+            name = self.tasks[int(t)]
+            mine = ids[task == t]
+            out[name] = float(np.mean([owners.get(str(int(i))) == name for i in mine]))
+        return out
+
+    def _cache_components(self) -> None:
+        if self.dpmm is None or not self.dpmm.is_fitted:
+            self._components = None
+            return
+        means, covs = self.dpmm.component_tensors(self.device, torch.float32)
+        log_w = torch.as_tensor(np.log(self.dpmm.weights_), dtype=torch.float32).to(self.device)
+        self._components = (means, covs, log_w)
+
+    # ------------------------------------------------------------------ task ends
+
+    def on_task_end(self, visit: TaskVisit) -> None:
+        learner = self.learner
+        assert learner is not None
+        self._flush_upstream(learner.pos.global_step)
+        if self.cfg.compare_z_modes:
+            self.compare_z_modes(visit)
+        last_of_loop = max(i for i, v in enumerate(learner.schedule) if v.loop == visit.loop)
+        if learner.pos.visit == last_of_loop and self.dpmm is not None:
+            entry = {
+                "loop": visit.loop,
+                "step": learner.pos.global_step,
+                "n_components": self.dpmm.n_components if self.dpmm.is_fitted else 0,
+                "component_ids": (
+                    [int(i) for i in self.dpmm.component_ids_] if self.dpmm.is_fitted else []
+                ),
+                "task_components": (self.last_refit or {}).get("task_components", {}),
+            }
+            self.loops.append(entry)
+            KnowledgeRecord(learner.run.path).write_loops(self.loops)
+            if len(self.loops) > 1:
+                before, after = self.loops[-2]["n_components"], entry["n_components"]
+                learner.run.log(
+                    f"knowledge space after loop {visit.loop + 1}: K = {after} "
+                    f"(after loop {visit.loop}: {before})"
+                )
+
+    def available_z_modes(self) -> list[str]:
+        fitted = self.dpmm is not None and self.dpmm.is_fitted
+        return [m for m in Z_MODES if m != "recall" or fitted]
+
+    def compare_z_modes(self, visit: TaskVisit) -> dict[str, float]:
+        """Evaluate every task with each z mode (the end-of-task evaluation already used
+        ``eval_z_mode``); rows go to ``z_modes.csv``, the summary to ``z_modes.json``."""
+        learner = self.learner
+        assert learner is not None
+        results: dict[str, dict[str, float]] = {}
+        last = learner.evals[-1] if learner.evals else None
+        modes = self.available_z_modes()
+        if (
+            last is not None
+            and last["end_of_task"]
+            and last["step"] == learner.pos.global_step
+            and self.cfg.eval_z_mode in modes
+        ):
+            results[self.cfg.eval_z_mode] = dict(last["success"])
+        for mode in modes:
+            if mode in results:
+                continue
+            self._forced_mode = mode
+            t0 = time.perf_counter()
+            try:
+                res = learner.evaluator.run(lambda o, t: learner.act(o, t, deterministic=True))
+            finally:
+                self._forced_mode = None
+            learner.eval_seconds += time.perf_counter() - t0
+            results[mode] = {t: float(s) for t, s in res.success_rate.items()}
+        step = learner.pos.global_step
+        for mode, success in results.items():
+            for task, s in success.items():
+                self.z_mode_rows.append(
+                    {
+                        "step": step,
+                        "loop": visit.loop,
+                        "position": visit.position,
+                        "trained_task": visit.task,
+                        "z_mode": mode,
+                        "eval_task": task,
+                        "success": float(s),
+                    }
+                )
+        self._write_z_modes()
+        means = {m: float(np.mean(list(s.values()))) for m, s in results.items()}
+        learner.run.log(
+            "z modes at step "
+            + f"{step:,}: "
+            + ", ".join(f"{m} {v:.2f}" for m, v in sorted(means.items()))
+        )
+        return means
+
+    def _write_z_modes(self) -> None:
+        learner = self.learner
+        assert learner is not None
+        path = learner.run.path / "z_modes.csv"
+        with open(path, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(ZMODE_FIELDS)
+            for r in self.z_mode_rows:
+                w.writerow([r[k] if k != "success" else f"{r[k]:.6g}" for k in ZMODE_FIELDS])
+        summary = z_mode_summary(self.z_mode_rows)
+        tmp = path.with_name("z_modes.json.tmp")
+        tmp.write_text(json.dumps(summary, indent=2) + "\n")
+        os.replace(tmp, path.with_name("z_modes.json"))
+
+    # ------------------------------------------------------------------ state
+
+    def state_dict(self) -> dict[str, Any]:
+        assert self.model is not None and self.learner is not None
+        return {
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "dpmm": _dpmm_bytes(self.dpmm),
+            "stats": self._stats.clone(),
+            "schedule": {
+                "step": self.learner.pos.global_step,
+                "upstream_block": self._upstream_block,
+                "next_fit": self._next_fit,
+                "n_stats": self._n_stats,
+                "n_upstream": self.n_upstream,
+                "n_refits": self.n_refits,
+            },
+            "z_mode_rows": [dict(r) for r in self.z_mode_rows],
+            "loops": [dict(r) for r in self.loops],
+            "last_refit": None if self.last_refit is None else dict(self.last_refit),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        assert self.model is not None and self.learner is not None
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        if self.dpmm is not None:
+            self.dpmm = _dpmm_from_bytes(state["dpmm"], self.cfg)
+        self._cache_components()
+        self._stats.copy_(state["stats"])
+        s = state["schedule"]
+        self._upstream_block = int(s["upstream_block"])
+        self._next_fit = int(s["next_fit"])
+        self._n_stats = int(s["n_stats"])
+        self.n_upstream = int(s["n_upstream"])
+        self.n_refits = int(s["n_refits"])
+        self.z_mode_rows = [dict(r) for r in state["z_mode_rows"]]
+        self.loops = [dict(r) for r in state["loops"]]
+        self.last_refit = state["last_refit"]
+        self._trim_files(int(s["step"]))
+
+    def _trim_files(self, step: int) -> None:
+        """A resumed run rewrites what it wrote after its checkpoint: drop it first."""
+        run = getattr(self.learner, "run", None)
+        if run is None or not Path(run.path).is_dir():
+            return
+        path = Path(run.path)
+        if (path / "upstream.csv").exists():
+            trim_csv(path / "upstream.csv", step)
+        record = KnowledgeRecord(path)
+        record.trim(step)
+        if self.loops:
+            record.write_loops(self.loops)
+        elif (record.path / "loops.json").exists():
+            (record.path / "loops.json").unlink()
+        if self.z_mode_rows or (path / "z_modes.csv").exists():
+            self._write_z_modes()
+
+
+def _workspace_map(obs_layout: str) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The fixed workspace normalisation of the layout, where the tasks package has one."""
+    try:
+        from legion.tasks.env import obs_normalizer
+    except ImportError:
+        return None
+    shift, scale = obs_normalizer(obs_layout)
+    return torch.as_tensor(shift), torch.as_tensor(scale)
+
+
+def z_mode_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Average success of each z mode over all comparisons and at the last one; the best."""
+    if not rows:
+        return {"modes": {}, "best": None}
+    last_step = max(r["step"] for r in rows)
+    modes: dict[str, dict[str, float]] = {}
+    for mode in sorted({r["z_mode"] for r in rows}):
+        mine = [r for r in rows if r["z_mode"] == mode]
+        final = [r["success"] for r in mine if r["step"] == last_step]
+        modes[mode] = {
+            "mean_success": float(np.mean([r["success"] for r in mine])),
+            "final_success": float(np.mean(final)) if final else float("nan"),
+            "comparisons": len({r["step"] for r in mine}),
+        }
+    complete = {
+        m: v
+        for m, v in modes.items()
+        if v["comparisons"] == max(x["comparisons"] for x in modes.values())
+    }
+    best = max(sorted(complete), key=lambda m: complete[m]["mean_success"])
+    return {"modes": modes, "best": best, "last_step": last_step}
+
+
+def _dpmm_bytes(dpmm) -> torch.Tensor | None:
+    """The knowledge space as the bytes of its own ``.npz`` file (exact, no pickle)."""
+    if dpmm is None or not dpmm.is_fitted:
+        return None
+    with tempfile.TemporaryDirectory() as tmp:
+        path = dpmm.save(Path(tmp) / "dpmm.npz")
+        data = path.read_bytes()
+    return torch.frombuffer(bytearray(data), dtype=torch.uint8).clone()
+
+
+def _dpmm_from_bytes(data: torch.Tensor | None, cfg: LegionConfig):
+    from legion.knowledge import DPMM
+
+    if data is None:
+        return DPMM(cfg.dpmm)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "dpmm.npz"
+        path.write_bytes(data.numpy().tobytes())
+        return DPMM.load(path)
