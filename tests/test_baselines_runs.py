@@ -153,7 +153,7 @@ class RecordingPackNet(PackNet):
     def on_task_start(self, visit):
         super().on_task_start(visit)
         if self.slot == 1:
-            self.before = {n: p.detach().clone() for n, p in self._params().items()}
+            self.before = {n: p.detach().clone() for n, p in self.parameters().items()}
             self.owner_before = {n: o.clone() for n, o in self.owner.items()}
             gen = torch.Generator().manual_seed(0)
             self.probe = torch.randn(32, self.learner.obs_dim, generator=gen)
@@ -166,7 +166,7 @@ def test_packnet_run_leaves_the_first_tasks_weights_bit_identical(tmp_path, monk
     learner.train()
     pack = learner.method
     assert pack.owner, "PackNet manages the actor's weights"
-    for n, p in pack._params().items():
+    for n, p in pack.parameters().items():
         if n in pack.owner:
             first = pack.owner_before[n] == 0
             assert torch.equal(pack.owner[n][first], pack.owner_before[n][first])

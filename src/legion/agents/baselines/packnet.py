@@ -113,12 +113,13 @@ class PackNet(OneHot):
         assert self.learner is not None
         return len(self.learner.schedule)
 
-    def _params(self) -> dict[str, nn.Parameter]:
+    def parameters(self) -> dict[str, nn.Parameter]:
+        """Every parameter PackNet manages: the masked weights, then biases and norms."""
         return {**self.weights, **self.others}
 
     @torch.no_grad()
     def _take_snapshot(self) -> None:
-        self.snapshot = {n: p.detach().clone() for n, p in self._params().items()}
+        self.snapshot = {n: p.detach().clone() for n, p in self.parameters().items()}
 
     # ------------------------------------------------------------------ visits
 
