@@ -264,3 +264,17 @@ def test_compose_is_a_legion_command(capsys):
     with pytest.raises(SystemExit):
         main(["--help"])
     assert "compose" in capsys.readouterr().out
+
+
+def test_cli_module_and_package_load_light():
+    """``legion --help`` stays fast: importing the command or the package loads no NumPy."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, legion.compose.cli, legion.compose\n"
+        "assert 'numpy' not in sys.modules and 'mujoco' not in sys.modules\n"
+        "assert all(hasattr(legion.compose, n) for n in legion.compose.__all__)\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
