@@ -2,7 +2,7 @@
 
 Prints a table (median over --repeats runs) and the command that reproduces it.
 
-    python benchmarks/env_throughput.py [--steps 3000] [--repeats 5]
+    python benchmarks/env_throughput.py [--episodes 40] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -19,52 +19,47 @@ import numpy as np
 from legion.tasks import Evaluator, TaskEnv, paper_tasks
 
 
-def raw_steps_per_s(env: TaskEnv, actions: np.ndarray) -> float:
-    """Meta-World's own ``env.step``, resetting at its 150-step limit."""
-    mw = env.mw
-    mw.reset()
-    t0 = time.perf_counter()
-    n = 0
-    for a in actions:
-        _, _, _, trunc, _ = mw.step(a)
-        n += 1
-        if trunc:
-            mw.reset()
-    return n / (time.perf_counter() - t0)
-
-
-def wrapper_steps_per_s(env: TaskEnv, actions: np.ndarray) -> float:
-    env.reset()
-    t0 = time.perf_counter()
-    n = 0
-    for a in actions:
-        _, _, _, trunc, _ = env.step(a)
-        n += 1
-        if trunc:
-            env.reset()
-    return n / (time.perf_counter() - t0)
+def interleaved_rates(env: TaskEnv, actions: np.ndarray, episodes: int) -> tuple[float, float]:
+    """Steps/s of Meta-World's own ``env.step`` and of the wrapper's, measured in alternating
+    150-step episodes on the same environment and actions, so that drifts in machine load
+    hit both alike."""
+    mw, horizon = env.mw, env.max_episode_steps
+    raw_t = wrap_t = 0.0
+    for ep in range(episodes):
+        acts = actions[(ep * horizon) % len(actions) :][:horizon]
+        for use_wrapper in (ep % 2 == 0, ep % 2 == 1):
+            if use_wrapper:
+                env.reset()
+                t0 = time.perf_counter()
+                for a in acts:
+                    env.step(a)
+                wrap_t += time.perf_counter() - t0
+            else:
+                mw.reset()
+                t0 = time.perf_counter()
+                for a in acts:
+                    mw.step(a)
+                raw_t += time.perf_counter() - t0
+    n = episodes * horizon
+    return n / raw_t, n / wrap_t
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=3000, help="steps per task and measurement")
-    ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--episodes", type=int, default=10, help="evaluator episodes per task")
+    ap.add_argument("--episodes", type=int, default=40, help="150-step episodes per variant")
+    ap.add_argument("--repeats", type=int, default=3, help="evaluator rounds")
+    ap.add_argument("--eval-episodes", type=int, default=10, help="evaluator episodes per task")
     args = ap.parse_args()
     warnings.simplefilter("ignore")
     tasks = paper_tasks()
     rng = np.random.default_rng(0)
-    actions = rng.uniform(-1, 1, (args.steps, 4))
+    actions = rng.uniform(-1, 1, (args.episodes * 150, 4)).astype(np.float32)
 
     print(f"{'task':<22}{'raw steps/s':>14}{'wrapper steps/s':>18}{'overhead':>10}")
     raw_all, wrap_all = [], []
     for task in tasks:
         env = TaskEnv(task, obs_layout="paper12", seed=0)
-        raws, wraps = [], []
-        for _ in range(args.repeats):  # interleave so drifts hit both alike
-            raws.append(raw_steps_per_s(env, actions))
-            wraps.append(wrapper_steps_per_s(env, actions))
-        r, w = statistics.median(raws), statistics.median(wraps)
+        r, w = interleaved_rates(env, actions, args.episodes)
         raw_all.append(r)
         wrap_all.append(w)
         print(f"{task:<22}{r:>14,.0f}{w:>18,.0f}{(r / w - 1) * 100:>9.1f}%")
@@ -77,7 +72,7 @@ def main() -> None:
     )
 
     t0 = time.perf_counter()
-    ev = Evaluator(tasks, episodes=args.episodes, seed=0)
+    ev = Evaluator(tasks, episodes=args.eval_episodes, seed=0)
     build = time.perf_counter() - t0
     policy_rng = np.random.default_rng(1)
 
@@ -86,10 +81,11 @@ def main() -> None:
 
     rounds = [ev.run(random_policy) for _ in range(args.repeats)]
     secs = statistics.median(r.seconds for r in rounds)
-    n_eps = len(tasks) * args.episodes
+    n_eps = len(tasks) * args.eval_episodes
     steps = rounds[0].env_steps
     print()
-    print(f"vectorised evaluator, {len(tasks)} tasks x {args.episodes} episodes, random policy")
+    n_ep = args.eval_episodes
+    print(f"vectorised evaluator, {len(tasks)} tasks x {n_ep} episodes, random policy")
     print(f"  {n_eps / secs:,.1f} episodes/s, {steps / secs:,.0f} env steps/s, {secs:.2f} s/round")
     print(f"  (building the {n_eps} environments once: {build:.1f} s)")
     print()
