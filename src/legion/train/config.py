@@ -99,6 +99,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "checkpoint_every": 20_000,
         "sac": {"hidden": 256, "layers": 2, "style": "relu", "batch_size": 128},
         "legion": {
+            "embed_reduction": "mean",
             "encoder_hidden": 256,
             "encoder_layers": 2,
             "decoder_hidden": 256,
@@ -119,6 +120,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "log_every": 150,
         "sac": {"hidden": 64, "layers": 2, "style": "relu", "batch_size": 64},
         "legion": {
+            "embed_reduction": "mean",
             "encoder_hidden": 64,
             "decoder_hidden": 64,
             "decoder_layers": 2,
