@@ -150,7 +150,8 @@ class Learner:
 
     def _update(self) -> None:
         self.buffer.sample(self.cfg.sac.batch_size, out=self._batch)
-        b = self._tbatch
+        # on the CPU the torch batch shares memory with the sampled arrays; elsewhere copy
+        b = self._tbatch if self.device.type == "cpu" else self._batch.to_torch(self.device)
         tid = b.task.long()
         ctx = self.method.context(b.obs, tid)
         next_ctx = self.method.context(b.next_obs, tid)
