@@ -67,6 +67,7 @@ def legion_env_steps_per_s(cfg: SACConfig, steps: int) -> float:
 
     warm = max(cfg.batch_size, 200)
     over = [
+        "agent=sac",
         "stream=reach",
         f"steps_per_task={warm + steps}",
         f"warmup_steps={warm}",
