@@ -271,18 +271,8 @@ def phrase_vectors(texts: list[str], encoder: str = "minilm") -> np.ndarray:
     """Unit-length embeddings of ``texts``: from the phrase cache when the default encoder
     is asked for, otherwise (and for texts not cached) from ``legion.language.embed``."""
     from legion.language.embeddings import embed
-    from legion.language.encoder import DEFAULT_ENCODER
 
-    out: list[np.ndarray | None] = [None] * len(texts)
-    if encoder == DEFAULT_ENCODER:
-        cached = phrase_cache().vectors
-        for i, t in enumerate(texts):
-            out[i] = cached.get(t)
-    missing = [i for i, v in enumerate(out) if v is None]
-    if missing:
-        for i, v in zip(missing, embed([texts[i] for i in missing], encoder)):
-            out[i] = v
-    vecs = np.stack(out).astype(np.float64)
+    vecs = embed(texts, encoder, caches=(phrase_cache(),)).astype(np.float64)
     return vecs / np.maximum(np.linalg.norm(vecs, axis=1, keepdims=True), 1e-12)
 
 

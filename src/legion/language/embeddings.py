@@ -72,15 +72,21 @@ def _encoder(spec: str) -> TextEncoder:
     return load_encoder(spec)
 
 
-def embed(texts: Sequence[str], encoder: str = DEFAULT_ENCODER) -> np.ndarray:
-    """Embeddings of ``texts`` (float32, one row each): from the shipped cache when the
-    default encoder is asked for and the text is cached, otherwise from the live encoder."""
+def embed(
+    texts: Sequence[str],
+    encoder: str = DEFAULT_ENCODER,
+    caches: Sequence[EmbeddingCache] = (),
+) -> np.ndarray:
+    """Embeddings of ``texts`` (float32, one row each). With the default encoder, texts found
+    in ``caches`` (other shipped caches made by the same encoder, e.g. plan phrases) or in the
+    shipped description cache are looked up; the rest come from the live encoder."""
     texts = list(texts)
     out: list[np.ndarray | None] = [None] * len(texts)
     if encoder == DEFAULT_ENCODER:
-        cached = shipped_cache().vectors
-        for i, t in enumerate(texts):
-            out[i] = cached.get(t)
+        for table in (*caches, shipped_cache()):
+            for i, t in enumerate(texts):
+                if out[i] is None:
+                    out[i] = table.vectors.get(t)
     missing = [i for i, v in enumerate(out) if v is None]
     if missing:
         try:
