@@ -1,11 +1,7 @@
 """Every lifelong baseline on real Meta-World: a smoke stream to completion, a run folder like any
 other run's, a resume after SIGKILL that continues bit for bit, and the replay each one uses."""
 
-import csv
 import json
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -17,6 +13,7 @@ from legion.replay import Reservoir as ReservoirBuffer
 from legion.train.config import resolve_config
 from legion.train.lifelong import Learner
 from legion.train.rundir import CSV_FILES
+from runtools import legion, read_csv
 
 AGENTS = ["finetune", "l2", "ewc", "packnet", "agem", "reservoir", "perfect-memory"]
 
@@ -46,21 +43,7 @@ RUN_FILES = [
     "summary.json",
     "report.md",
 ]
-LEGION = [sys.executable, "-m", "legion.cli"]
-
-
-def read_csv(path):
-    with open(path, newline="") as f:
-        return list(csv.reader(f))
-
-
-def cli(*args, env=None, check=True):
-    proc = subprocess.run(
-        LEGION + list(args), capture_output=True, text=True, env={**os.environ, **(env or {})}
-    )
-    if check and proc.returncode != 0:
-        raise AssertionError(proc.stderr)
-    return proc
+cli = legion
 
 
 @pytest.fixture(scope="module")

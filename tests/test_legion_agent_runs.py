@@ -2,13 +2,9 @@
 folder holds the knowledge record, a revisit loop adds no component, every ablation switch
 runs, and a run killed with SIGKILL resumes bit for bit."""
 
-import csv
 import json
-import os
-import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -16,6 +12,7 @@ import pytest
 from legion.knowledge import DPMM
 from legion.train.config import resolve_config
 from legion.train.lifelong import Learner
+from runtools import kill_after_checkpoint, legion, read_csv
 
 QUIET = ["threads=1", "progress=false", "tensorboard=false"]
 
@@ -35,11 +32,6 @@ TINY = QUIET + [
     "legion.refit_every=200",
     "legion.refit_samples=300",
 ]
-
-
-def read_csv(path):
-    with open(path, newline="") as f:
-        return list(csv.reader(f))
 
 
 def refit(run, step):
@@ -224,7 +216,6 @@ def test_options_run_together(tmp_path):
 
 # ---------------------------------------------------------------------------- resume
 
-LEGION = [sys.executable, "-m", "legion.cli"]
 RESUME_RUN = QUIET + [
     "steps_per_task=600",
     "warmup_steps=150",
@@ -266,27 +257,12 @@ def run_files(run):
 
 def test_resume_after_sigkill_continues_bit_for_bit(tmp_path):
     ref = tmp_path / "ref"
-    subprocess.run(LEGION + train_args(ref), check=True, capture_output=True)
+    legion(*train_args(ref))
     out = tmp_path / "run"
-    proc = subprocess.Popen(LEGION + train_args(out), stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 180
-    while time.time() < deadline:
-        latest = out / "checkpoints" / "LATEST"
-        # past the first task's refits and into the second task
-        if latest.exists() and latest.read_text().strip() >= "step-000000000600":
-            break
-        time.sleep(0.05)
-    time.sleep(0.3)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL
+    # past the first task's refits and into the second task
+    kill_after_checkpoint(train_args(out), out, "step-000000000600")
     assert not (out / "summary.json").exists()
-    subprocess.run(
-        LEGION + ["train", "--resume", str(out)],
-        check=True,
-        capture_output=True,
-        env={**os.environ},
-    )
+    legion("train", "--resume", str(out))
     mine, theirs = run_files(out), run_files(ref)
     assert mine.keys() == theirs.keys()
     for name in theirs:

@@ -1,12 +1,7 @@
 """The lifelong loop on real Meta-World: run folders, success matrix, resume, bad input."""
 
-import csv
 import json
-import os
 import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +12,7 @@ from legion.agents.method import METHODS, Method
 from legion.errors import LegionError
 from legion.train.config import resolve_config
 from legion.train.lifelong import Learner, NonFiniteError
+from runtools import kill_after_checkpoint, legion, read_csv
 
 #: A very small stream: two tasks, 600 steps each, tiny networks, one thread.
 TINY = [
@@ -35,11 +31,6 @@ TINY = [
 
 def tiny(*extra):
     return resolve_config("smoke", TINY + list(extra))
-
-
-def read_csv(path):
-    with open(path, newline="") as f:
-        return list(csv.reader(f))
 
 
 @pytest.fixture(scope="module")
@@ -188,19 +179,7 @@ def test_new_run_refuses_to_overwrite(tmp_path):
 
 # ---------------------------------------------------------------------------- CLI and resume
 
-LEGION = [sys.executable, "-m", "legion.cli"]
-
-
-def cli(*args, env=None, check=True):
-    proc = subprocess.run(
-        LEGION + list(args),
-        capture_output=True,
-        text=True,
-        env={**os.environ, **(env or {})},
-    )
-    if check and proc.returncode != 0:
-        raise AssertionError(proc.stderr)
-    return proc
+cli = legion
 
 
 def eval_rows(run):
@@ -225,18 +204,7 @@ def reference_run(tmp_path_factory):
 
 def test_resume_after_sigkill_mid_task_gives_identical_curves(tmp_path, reference_run):
     out = tmp_path / "run"
-    proc = subprocess.Popen(LEGION + train_args(out), stderr=subprocess.PIPE, text=True)
-    # wait until the first checkpoint exists and training has moved past it
-    deadline = time.time() + 120
-    while time.time() < deadline:
-        latest = out / "checkpoints" / "LATEST"
-        if latest.exists() and latest.read_text().strip() >= "step-000000000600":
-            break
-        time.sleep(0.05)
-    time.sleep(0.3)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL
+    kill_after_checkpoint(train_args(out), out, "step-000000000600")
     cli("train", "--resume", str(out))
     assert eval_rows(out) == eval_rows(reference_run)
     assert train_rows(out) == train_rows(reference_run)

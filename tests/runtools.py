@@ -1,0 +1,44 @@
+"""Shared tools for tests that drive `legion` runs in real subprocesses."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+LEGION = [sys.executable, "-m", "legion.cli"]
+
+
+def legion(*args: str, env: dict[str, str] | None = None, check: bool = True):
+    """Run ``legion ARGS`` in a subprocess; raise with its stderr if it fails and ``check``."""
+    proc = subprocess.run(
+        LEGION + list(args), capture_output=True, text=True, env={**os.environ, **(env or {})}
+    )
+    if check and proc.returncode != 0:
+        raise AssertionError(proc.stderr)
+    return proc
+
+
+def read_csv(path: Path) -> list[list[str]]:
+    with open(path, newline="") as f:
+        return list(csv.reader(f))
+
+
+def kill_after_checkpoint(args: list[str], out: Path, checkpoint: str, timeout: float = 180):
+    """Start ``legion ARGS`` writing into ``out``, wait until its newest checkpoint is at least
+    ``checkpoint`` (e.g. ``"step-000000000600"``) and training has moved on, then SIGKILL it."""
+    proc = subprocess.Popen(LEGION + list(args), stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + timeout
+    latest = Path(out) / "checkpoints" / "LATEST"
+    while time.time() < deadline:
+        if latest.exists() and latest.read_text().strip() >= checkpoint:
+            break
+        time.sleep(0.05)
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, proc.returncode
