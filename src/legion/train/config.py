@@ -90,7 +90,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "replay": {"policy": "perfect-memory", "capacity": 10_000_000},
     },
     "quick": {
-        "stream": "reach,drawer-close,button-press",
+        "stream": "reach,drawer-close,handle-press",
         "steps_per_task": 40_000,
         "layout_mode": "fixed",
         "warmup_steps": 1500,
