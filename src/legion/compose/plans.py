@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from legion.compose.scenes import _NAME, load_named_entries
+from legion.compose.scenes import _check_fields as _fields
 from legion.errors import LegionError, closest
 
 #: The least cosine similarity between a command and a phrase that counts as a match.
@@ -136,19 +138,6 @@ def normalise(text: str) -> str:
 
 # --------------------------------------------------------------------------- parsing
 
-_NAME = re.compile(r"[a-z0-9][a-z0-9-]*")
-
-
-def _fields(entry: Any, valid: set[str], where: str) -> dict[str, Any]:
-    if not isinstance(entry, dict):
-        raise LegionError(f"{where} must be a mapping")
-    bad = set(entry) - valid
-    if bad:
-        raise LegionError(
-            f"{where} has unknown field(s) {sorted(bad)}; valid: {', '.join(sorted(valid))}"
-        )
-    return entry
-
 
 def _step(item: Any, where: str) -> PlanStep:
     if isinstance(item, str):
@@ -176,17 +165,10 @@ def _step(item: Any, where: str) -> PlanStep:
 def parse_plans(text: str, source: str = "<plans>") -> dict[str, Plan]:
     """Plans from YAML text (format: the header of ``plans.yaml``), each checked against
     its scene's subtasks."""
-    import yaml
-
     from legion.compose.scenes import get_scene
     from legion.compose.subtasks import scene_subtasks
 
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        raise LegionError(f"{source}: not valid YAML: {err}") from None
-    if not isinstance(data, dict) or not data:
-        raise LegionError(f"{source}: the top level must map plan names to plans")
+    data = load_named_entries(text, source, "plan")
     plans: dict[str, Plan] = {}
     for name, entry in data.items():
         name = str(name)

@@ -390,8 +390,8 @@ def _check_fields(entry: Any, valid: set[str], where: str) -> dict[str, Any]:
     return entry
 
 
-def parse_scenes(text: str, source: str = "<scenes>") -> dict[str, Scene]:
-    """Scenes from YAML text (see the module docstring for the format)."""
+def load_named_entries(text: str, source: str, kind: str) -> dict[Any, Any]:
+    """A YAML library (scenes, plans) whose top level maps ``kind`` names to entries."""
     import yaml
 
     try:
@@ -399,7 +399,13 @@ def parse_scenes(text: str, source: str = "<scenes>") -> dict[str, Scene]:
     except yaml.YAMLError as err:
         raise LegionError(f"{source}: not valid YAML: {err}") from None
     if not isinstance(data, dict) or not data:
-        raise LegionError(f"{source}: the top level must map scene names to scenes")
+        raise LegionError(f"{source}: the top level must map {kind} names to {kind}s")
+    return data
+
+
+def parse_scenes(text: str, source: str = "<scenes>") -> dict[str, Scene]:
+    """Scenes from YAML text (see the module docstring for the format)."""
+    data = load_named_entries(text, source, "scene")
     scenes: dict[str, Scene] = {}
     for name, entry in data.items():
         name = str(name)
