@@ -284,13 +284,13 @@ def test_cli_empty_command_and_argument_errors(tmp_path, capsys):
     assert "--calibration FILE and --shield FILE" in capsys.readouterr().err
 
 
-def test_run_folders_raise_a_clear_error_until_the_loader_exists(tmp_path, capsys):
+def test_folders_that_are_not_runs_are_clear_errors(tmp_path, capsys):
     with pytest.raises(LegionError, match="no run folder"):
         load_frozen_agent(tmp_path / "missing")
     with pytest.raises(LegionError, match="z mode"):
         load_frozen_agent(tmp_path, z_mode="best")
     code = main(["deploy", str(tmp_path), "--robot", "sim:reach", "--command", "reach"])
-    assert code == 2 and "not supported by this version" in capsys.readouterr().err
+    assert code == 2 and "is not a run folder (it has no config.json" in capsys.readouterr().err
 
 
 def test_helper_words_and_run_dir_coexist(capsys):

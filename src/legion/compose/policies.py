@@ -143,13 +143,15 @@ def _run_folder_policy(path: Path, mode: str) -> SubtaskPolicy:
     """A trained agent's run folder, loaded frozen by :mod:`legion.deploy`."""
     from legion.deploy.agents import load_frozen_agent
 
-    return AgentPolicy(load_frozen_agent(path, z_mode=mode), name=str(path))
+    agent = load_frozen_agent(path, z_mode=mode)
+    return AgentPolicy(agent, name=f"{path} ({agent.summary()})")
 
 
 class AgentPolicy(BasePolicy):
     """A deployable agent (:class:`legion.deploy.interface.Agent`: ``reset()``,
-    ``act(observation, instruction)``) as a :class:`SubtaskPolicy`. The agent embeds the
-    instruction itself; its ``knowledge_component()``, when it has one, is recorded."""
+    ``act(observation, instruction)``, optionally ``prepare(instruction)``) as a
+    :class:`SubtaskPolicy`. The agent embeds the instruction itself; its
+    ``knowledge_component()``, when it has one, is recorded."""
 
     uses_language = False
 
@@ -160,6 +162,9 @@ class AgentPolicy(BasePolicy):
 
     def begin(self, subtask: Subtask, obs: np.ndarray) -> None:
         self.agent.reset()
+        prepare = getattr(self.agent, "prepare", None)
+        if prepare is not None:
+            prepare(subtask.instruction)
 
     def act(self, obs: np.ndarray, subtask: Subtask) -> np.ndarray:
         obs = np.asarray(obs, dtype=np.float32)

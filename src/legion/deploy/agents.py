@@ -13,14 +13,16 @@ from __future__ import annotations
 import re
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from legion.errors import LegionError
 
+if TYPE_CHECKING:
+    from legion.deploy.frozen import FrozenAgent
+
 AGENT_KINDS = ("expert", "random", "adversarial")
-Z_MODES = ("sample", "mean", "recall")
 
 
 def load_frozen_agent(
@@ -29,22 +31,25 @@ def load_frozen_agent(
     device: str = "cpu",
     z_mode: str = "sample",
     encoder: str | None = None,
-) -> Any:
+    deterministic: bool = True,
+    seed: int = 0,
+) -> FrozenAgent:
     """The trained agent of a run folder, frozen (eval mode, no gradients), as an
-    :class:`~legion.deploy.interface.Agent`: its task encoder, knowledge space and actor, with
-    instructions embedded online by the run's sentence encoder (``encoder`` overrides it),
-    and ``z_mode`` choosing how the latent is formed (``sample``, ``mean`` of the encoder's
-    posterior, or ``recall``: the mean of the knowledge-space component it is assigned to).
-    The agent's ``obs_layout`` is the run's observation layout.
-    """
-    if z_mode not in Z_MODES:
-        raise LegionError(f"unknown z mode {z_mode!r}; valid: {', '.join(Z_MODES)}")
-    path = Path(run_dir)
-    if not path.is_dir():
-        raise LegionError(f"no run folder at {path}")
-    raise LegionError(
-        f"{path}: loading trained agents from run folders is not supported by this version "
-        "of LEGION yet; use --agent expert (Meta-World's scripted expert) to run a deployment"
+    :class:`~legion.deploy.interface.Agent`: for LEGION its task encoder, knowledge space and
+    actor, with instructions embedded online by the run's sentence encoder (``encoder``
+    overrides it) and ``z_mode`` choosing how the latent is formed (``sample``, ``mean`` of
+    the encoder's posterior, or ``recall``: the mean of the knowledge-space component it is
+    assigned to); for other methods their actor and task conditioning. The agent's
+    ``obs_layout`` is the run's observation layout. See :mod:`legion.deploy.frozen`."""
+    from legion.deploy.frozen import load_frozen_agent as load
+
+    return load(
+        run_dir,
+        device=device,
+        z_mode=z_mode,
+        encoder=encoder,
+        deterministic=deterministic,
+        seed=seed,
     )
 
 

@@ -268,7 +268,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
             agent = load_frozen_agent(
                 args.run_dir, device=args.device, z_mode=args.z_mode, encoder=args.encoder
             )
-            agent_name = str(args.run_dir)
+            agent_name = f"{args.run_dir} ({agent.summary()})"
         else:
             agent = make_agent(args.agent, task=task, seed=args.seed, catalogue=scene_catalogue)
             agent_name = args.agent + (f" ({task})" if args.agent == "expert" and task else "")
@@ -301,7 +301,12 @@ def cmd_deploy(args: argparse.Namespace) -> int:
         loop=loop,
         log=log,
         estop=estop,
-        info={"robot": robot_spec, "agent": agent_name, "commands": list(args.command)},
+        info={
+            "robot": robot_spec,
+            "agent": agent_name,
+            "commands": list(args.command),
+            **({"trained_agent": agent.describe()} if args.run_dir else {}),
+        },
     )
     try:
         result = dep.run(args.command)

@@ -121,24 +121,43 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
     return path
 
 
-def load_checkpoint(path: Path) -> tuple[dict[str, Any], dict[str, Any], Path]:
-    """Verify and read a checkpoint: ``(tensors, state, replay_file)``."""
+def _verify(path: Path, names: tuple[str, ...] | None = None) -> None:
+    """Check the files of a checkpoint (``names``, default all) against its manifest."""
     manifest = path / MANIFEST
     try:
         expected = json.loads(manifest.read_text())
     except (OSError, json.JSONDecodeError) as err:
         raise LegionError(f"checkpoint {path} is corrupt: cannot read {MANIFEST} ({err})") from None
-    for fname, digest in expected.items():
+    for fname in expected if names is None else names:
         f = path / fname
+        if fname not in expected:
+            raise LegionError(f"checkpoint {path} is corrupt: {MANIFEST} does not list {fname}")
         if not f.exists():
             raise LegionError(f"checkpoint {path} is corrupt: {fname} is missing")
-        if _sha256(f) != digest:
+        if _sha256(f) != expected[fname]:
             raise LegionError(
                 f"checkpoint {path} is corrupt: {fname} does not match its recorded SHA-256"
             )
+
+
+def _read(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     try:
         tensors = torch.load(path / "model.pt", map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 - any unpickling failure means a bad file
         raise LegionError(f"checkpoint {path}/model.pt cannot be loaded safely: {err}") from None
     state = json.loads((path / "state.json").read_text())
+    return tensors, state
+
+
+def load_checkpoint(path: Path) -> tuple[dict[str, Any], dict[str, Any], Path]:
+    """Verify and read a checkpoint: ``(tensors, state, replay_file)``."""
+    _verify(path)
+    tensors, state = _read(path)
     return tensors, state, path / "replay.npz"
+
+
+def load_model(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Verify and read a checkpoint's networks and state, not its replay buffer (which may
+    be gigabytes): ``(tensors, state)``. For loading a trained agent to act with."""
+    _verify(path, ("model.pt", "state.json"))
+    return _read(path)

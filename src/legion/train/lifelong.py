@@ -27,19 +27,19 @@ from typing import Any
 import numpy as np
 import torch
 
-from legion.agents.method import Method, TaskVisit, make_method
+from legion.agents.method import Method, TaskVisit
+from legion.agents.policy import build_policy
 from legion.agents.sac import SAC, STAT_NAMES
 from legion.errors import LegionError
 from legion.replay import Batch
 from legion.tasks.catalogue import load_catalogue
-from legion.tasks.env import OBS_LAYOUTS, NonFiniteObservation, TaskEnv, obs_normalizer
+from legion.tasks.env import ACTION_DIM, OBS_LAYOUTS, NonFiniteObservation, TaskEnv
 from legion.tasks.evaluate import EvalResult, Evaluator
 from legion.tasks.streams import Stream, parse_stream
 from legion.train.checkpoint import CheckpointWriter, latest_checkpoint, load_checkpoint
 from legion.train.config import TrainConfig
 from legion.train.rundir import RunFolder
 
-ACTION_DIM = 4
 #: Seed offset between loops of a stream in ``random`` layout mode (a revisit sees new
 #: layouts; in ``fixed`` mode it sees the task's one layout again).
 LOOP_SEED_STRIDE = 100_003
@@ -68,31 +68,19 @@ class Learner:
             torch.set_num_threads(cfg.threads)
         self.device = torch.device(cfg.device)
         self.catalogue = load_catalogue()
-        self.stream: Stream = parse_stream(
-            cfg.stream,
-            steps_per_task=cfg.steps_per_task,
-            loops=cfg.loops or None,
-            seed=cfg.seed,
-            catalogue=self.catalogue,
-        )
+        self.stream: Stream = self._make_stream()
         self.tasks = self.stream.unique_tasks
-        self.schedule = [
-            TaskVisit(task=t, index=self.tasks.index(t), position=p, loop=loop)
-            for loop, p, t in self.stream.schedule
-        ]
+        self.schedule: list[TaskVisit] = self._make_schedule()
         self.obs_dim = OBS_LAYOUTS[cfg.obs_layout]
         torch.manual_seed(cfg.seed)
-        self.method: Method = make_method(cfg.agent)
-        ctx_dim = self.method.context_dim(self.obs_dim, len(self.tasks))
-        self.sac = SAC(
-            self.obs_dim,
-            ACTION_DIM,
-            ctx_dim,
-            len(self.tasks),
-            cfg.sac,
-            self.device,
-            obs_normalizer=obs_normalizer(cfg.obs_layout),
-        )
+        self.method: Method
+        self.sac: SAC
+        self.method, self.sac = build_policy(cfg, len(self.tasks), self.device)
+        if cfg.mode not in self.method.modes:
+            raise LegionError(
+                f"agent {cfg.agent!r} does not run in {cfg.mode} mode; {cfg.mode} agents: "
+                + ", ".join(agents_for_mode(cfg.mode))
+            )
         replay = self.method.replay_config(cfg.replay, self.stream)
         self.buffer = replay.build(self.obs_dim, ACTION_DIM, seed=cfg.seed)
         if replay.policy == "perfect-memory" and replay.capacity < self.stream.total_steps:
@@ -129,6 +117,23 @@ class Learner:
             self._restore()
         else:
             self.run.create(cfg, self.stream, self.method)
+
+    def _make_stream(self) -> Stream:
+        cfg = self.cfg
+        return parse_stream(
+            cfg.stream,
+            steps_per_task=cfg.steps_per_task,
+            loops=cfg.loops or None,
+            seed=cfg.seed,
+            catalogue=self.catalogue,
+        )
+
+    def _make_schedule(self) -> list[TaskVisit]:
+        """The visits the loop trains, in order: one per task of every loop of the stream."""
+        return [
+            TaskVisit(task=t, index=self.tasks.index(t), position=p, loop=loop)
+            for loop, p, t in self.stream.schedule
+        ]
 
     # ------------------------------------------------------------------ acting
 
@@ -244,15 +249,7 @@ class Learner:
         visit = self.schedule[self.pos.visit]
         env = self._env_for(visit)
         if self.pos.step == 0:
-            if self.method.reset_optimizer:
-                self.sac.reset_optimizer()
-            if self.method.reset_buffer:
-                self.buffer.clear()
-            self.method.on_task_start(visit)
-            self.run.log(
-                f"task {self.pos.visit + 1}/{len(self.schedule)}: {visit.task} "
-                f"(loop {visit.loop + 1}) from step {self.pos.global_step:,}"
-            )
+            self._start_visit(visit)
         elif self._env_rng_state is not None and self.cfg.layout_mode == "random":
             # resuming mid-visit at an episode boundary: the next reset draws the layout the
             # uninterrupted run drew (fixed mode draws nothing after the first reset)
@@ -284,19 +281,10 @@ class Learner:
             ep_len += 1
             self.pos.step += 1
             self.pos.global_step += 1
-            if self.pos.step > cfg.warmup_steps and len(self.buffer) >= cfg.sac.batch_size:
-                self.update_debt += cfg.updates_per_step
-                while self.update_debt >= 1.0:
-                    self._update()
-                    self.update_debt -= 1.0
-            g = self.pos.global_step
-            if g % cfg.log_every == 0:
-                self._flush_stats()
-            if cfg.checkpoint_every and g % cfg.checkpoint_every == 0:
-                checkpoint_due = True
             last_step = self.pos.step == cfg.steps_per_task
-            if g % cfg.eval_every == 0 or last_step:
-                self._evaluate_now(visit, end_of_task=last_step)
+            learning = self.pos.step > cfg.warmup_steps
+            checkpoint_due |= self._after_env_step(visit, learning, last_step)
+            g = self.pos.global_step
             if terminated or truncated or last_step:
                 self.run.log_episode(g, visit, ep_return, ep_success, ep_len)
                 ep_return, ep_success, ep_len = 0.0, False, 0
@@ -309,18 +297,55 @@ class Learner:
                     checkpoint_due = False
                 obs, _ = env.reset()
             if g % 100 == 0:
-                now = time.perf_counter()
-                rate = (g - s_last) / max(now - t_last, 1e-9)
-                t_last, s_last = now, g
-                bar.update(g - bar.n)
-                bar.set_postfix_str(self.run.postfix(visit, rate, self.evals), refresh=False)
+                t_last, s_last = self._show_progress(bar, visit, t_last, s_last)
         self.train_seconds += time.perf_counter() - t_visit
+        env.close()
+        self._end_visit(bar, visit)
+
+    def _start_visit(self, visit: TaskVisit) -> None:
+        """A visit begins: the method's switches and ``on_task_start``."""
+        if self.method.reset_optimizer:
+            self.sac.reset_optimizer()
+        if self.method.reset_buffer:
+            self.buffer.clear()
+        self.method.on_task_start(visit)
+        self.run.log(
+            f"task {self.pos.visit + 1}/{len(self.schedule)}: {visit.task} "
+            f"(loop {visit.loop + 1}) from step {self.pos.global_step:,}"
+        )
+
+    def _after_env_step(self, visit: TaskVisit, learning: bool, last_step: bool) -> bool:
+        """Everything that follows one env step (already counted in ``pos``): its updates
+        (when ``learning``), statistics and evaluation (always at the ``last_step`` of a
+        visit). Returns True when a checkpoint falls due at this step."""
+        cfg = self.cfg
+        if learning and len(self.buffer) >= cfg.sac.batch_size:
+            self.update_debt += cfg.updates_per_step
+            while self.update_debt >= 1.0:
+                self._update()
+                self.update_debt -= 1.0
+        g = self.pos.global_step
+        if g % cfg.log_every == 0:
+            self._flush_stats()
+        if g % cfg.eval_every == 0 or last_step:
+            self._evaluate_now(visit, end_of_task=last_step)
+        return bool(cfg.checkpoint_every) and g % cfg.checkpoint_every == 0
+
+    def _show_progress(self, bar, visit: TaskVisit, t_last: float, s_last: int) -> tuple:
+        g = self.pos.global_step
+        now = time.perf_counter()
+        rate = (g - s_last) / max(now - t_last, 1e-9)
+        bar.update(g - bar.n)
+        bar.set_postfix_str(self.run.postfix(visit, rate, self.evals), refresh=False)
+        return now, g
+
+    def _end_visit(self, bar, visit: TaskVisit) -> None:
+        """A visit ends: ``on_task_end``, then the next visit's position and a checkpoint."""
         bar.update(self.pos.global_step - bar.n)
         self.method.on_task_end(visit)
-        env.close()
         self.pos.visit += 1
         self.pos.step = 0
-        if cfg.checkpoint_every:
+        if self.cfg.checkpoint_every:
             self.checkpoint()
 
     def _evaluate_now(self, visit: TaskVisit, end_of_task: bool) -> None:
@@ -429,11 +454,28 @@ class Learner:
         self.run.log(f"resumed from {path.name} at step {self.pos.global_step:,}")
 
 
+def agents_for_mode(mode: str) -> list[str]:
+    """Names of the registered agents that run in ``mode`` (lifelong or multitask)."""
+    from legion.agents import METHODS
+
+    return sorted(n for n, cls in METHODS.items() if mode in getattr(cls, "modes", ()))
+
+
+def make_learner(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False) -> Learner:
+    """The learner of the run's mode: :class:`Learner` (lifelong) or
+    :class:`legion.train.multitask.MultitaskLearner`."""
+    if cfg.mode == "multitask":
+        from legion.train.multitask import MultitaskLearner
+
+        return MultitaskLearner(cfg, run_dir, resume=resume)
+    return Learner(cfg, run_dir, resume=resume)
+
+
 def train(cfg: TrainConfig, out: str | Path) -> dict[str, Any]:
     """Train a new run into ``out``."""
-    return Learner(cfg, out).train()
+    return make_learner(cfg, out).train()
 
 
 def resume(out: str | Path, cfg: TrainConfig) -> dict[str, Any]:
     """Continue the run in ``out`` from its latest checkpoint."""
-    return Learner(cfg, out, resume=True).train()
+    return make_learner(cfg, out, resume=True).train()

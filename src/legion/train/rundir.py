@@ -35,6 +35,9 @@ import numpy as np
 
 from legion.errors import LegionError
 
+#: The format of a run folder, recorded in its ``config.json`` (``"format"``); readers of run
+#: folders (resume, deployment) check it.
+RUN_FORMAT = "legion.run/1"
 TRAIN_FIELDS = [
     "step",
     "task",
@@ -115,7 +118,7 @@ class RunFolder:
         write_json(
             self.path / "config.json",
             {
-                "format": "legion.run/1",
+                "format": RUN_FORMAT,
                 "config": cfg.to_dict(),
                 "stream": stream.to_dict(),
                 "tasks": list(stream.unique_tasks),

@@ -50,6 +50,7 @@ class Legion(Method):
     help = "LEGION: task encoder + decoders + DPMM knowledge space, SAC on concat(s, z)"
     reset_optimizer = True
     reset_buffer = False
+    modes = ("lifelong", "multitask")
 
     def __init__(self, config: LegionConfig | None = None) -> None:
         super().__init__()
@@ -203,10 +204,17 @@ class Legion(Method):
 
     def recall(self, z: torch.Tensor) -> torch.Tensor:
         """Snap each row to the mean of its most responsible knowledge component."""
-        assert self._components is not None
+        k = self.component_index(z)
+        assert self._components is not None and k is not None
+        return self._components[0][k]
+
+    def component_index(self, z: torch.Tensor) -> torch.Tensor | None:
+        """Index of each row's most responsible knowledge component (the largest
+        w_k N(z; m_k, Σ_k)), or None before the first fit."""
+        if self._components is None:
+            return None
         means, covs, log_w = self._components
-        k = gaussian_log_scores(z.detach(), means, covs, log_w).argmax(1)
-        return means[k]
+        return gaussian_log_scores(z.detach(), means, covs, log_w).argmax(1)
 
     # ------------------------------------------------------------------ schedule
 
