@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "legion.language.cli",
     "legion.train.cli",
     "legion.metrics.cli",
+    "legion.report.cli",
     "legion.knowledge.cli",
     "legion.deploy.cli",
     "legion.compose.cli",

@@ -1,0 +1,243 @@
+"""Assembling the report of one or more runs: tables, figures and sections.
+
+:func:`build_report` reads the runs, groups them (method, stream and setting; seeds
+aggregated), and lays out for every group the success matrix, the curves, the data ratio
+and, for runs with a knowledge record, the t-SNE snapshots and the component count; with
+several groups, a comparison of the methods comes first.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from legion.errors import LegionError
+from legion.report import knowledge as kn
+from legion.report import plots
+from legion.report.reference import published_curve
+from legion.report.render import FigureItem, Report, Section, write_report
+from legion.report.runs import RunGroup, RunRecord, group_runs, load_runs
+from legion.report.tables import comparison_table, matrix_metrics, matrix_table
+
+__all__ = ["ReportOptions", "build_report", "make_report"]
+
+
+@dataclass(frozen=True)
+class ReportOptions:
+    """Choices of :func:`build_report`.
+
+    Attributes:
+        tsne_snapshots: how many "after task" snapshots of the knowledge space to project
+            (spread over the stream, the last task always included); 0 leaves t-SNE out.
+        published: overlay the authors' published curve on the average-success plots.
+        progress: show a progress bar while t-SNE runs.
+        title: the report's title (default: from the runs).
+    """
+
+    tsne_snapshots: int = 5
+    published: bool = True
+    progress: bool = True
+    title: str | None = None
+
+
+def _run_line(run: RunRecord) -> str:
+    stream = " → ".join(run.stream_tasks) + (f" × {run.loops} loops" if run.loops > 1 else "")
+    return (
+        f"{run.source}: {run.agent}, seed {run.seed}, {stream}, {run.steps_per_task:,} steps per "
+        f"task, {run.global_step:,} env steps, {run.train_seconds:.0f} s training"
+    )
+
+
+def _figure(
+    group_index: int, group: RunGroup, kind: str, title: str, caption: str, png: bytes
+) -> FigureItem:
+    return FigureItem(
+        name=f"{group_index + 1:02d}-{group.slug}-{kind}.png", title=title, caption=caption, png=png
+    )
+
+
+def _knowledge_sections(index: int, group: RunGroup, options: ReportOptions) -> list[Section]:
+    """t-SNE snapshots (first seed with a knowledge record) and component count (every seed
+    with one)."""
+    recorded = [r for r in group.runs if r.knowledge_dir is not None]
+    if not recorded:
+        if group.agent == "legion":
+            return [
+                Section(
+                    "Knowledge space",
+                    [
+                        "No knowledge record: these runs were given as summaries; the t-SNE "
+                        "snapshots and the component count need the run folders."
+                    ],
+                )
+            ]
+        return []
+    sections = []
+    run = recorded[0]
+    assert run.knowledge_dir is not None
+    refits = kn.end_of_visit_refits(run.knowledge_dir)
+    if options.tsne_snapshots > 0 and refits:
+        chosen = kn.select_visits(len(refits), options.tsne_snapshots)
+        snaps = [kn.load_snapshot(refits[v], run.stream_tasks) for v in chosen]
+        groups: list[list[kn.Snapshot]] = [[s] for s in snaps]
+        titles = [
+            f"after task {s.visit + 1} ({s.trained_task}"
+            + (f", loop {s.loop + 1}" if run.loops > 1 else "")
+            + f"), step {s.step:,}"
+            for s in snaps
+        ]
+        if run.loops > 1:
+            ends: dict[int, dict] = {}
+            for entry in refits:
+                ends[int(entry["loop"])] = entry
+            groups.append([kn.load_snapshot(ends[lp], run.stream_tasks) for lp in sorted(ends)])
+            titles.append("after every loop (jointly embedded)")
+        projections = kn.embed_snapshots(
+            groups, progress=options.progress, desc=f"t-SNE {group.label}"
+        )
+        panels = list(zip(titles, groups, projections))
+        png = plots.tsne_figure(
+            panels, f"{group.label}, seed {run.seed}: t-SNE of the knowledge space"
+        )
+        caption = (
+            "Latents recorded at the last refit of each selected task visit, projected to 2-D "
+            "by t-SNE (each panel on its own). Colour: knowledge-space component (permanent "
+            "id); opacity: order in time, by when the point's task was first trained (light: "
+            "early tasks, dark: recent ones); marker: loop of the stream (circle: loop 1, "
+            "cross: loop 2, …). The paper's Fig. 3."
+        )
+        sections.append(
+            Section(
+                "Knowledge space: t-SNE snapshots",
+                figures=[
+                    _figure(
+                        index, group, "tsne", "t-SNE snapshots of the knowledge space", caption, png
+                    )
+                ],
+            )
+        )
+    histories = [
+        (r.seed, kn.component_history(r.knowledge_dir)) for r in recorded if r.knowledge_dir
+    ]
+    png = plots.component_count_figure(group, histories)
+    caption = (
+        "Number of components K of the knowledge space after every refit (knowledge/history.csv), "
+        "one line per seed; shaded bands alternate task visits."
+    )
+    sections.append(
+        Section(
+            "Knowledge space: components over time",
+            figures=[_figure(index, group, "components", "Components over time", caption, png)],
+        )
+    )
+    return sections
+
+
+def _group_section(index: int, group: RunGroup, options: ReportOptions) -> Section:
+    run = group.first
+    stream = " → ".join(run.stream_tasks) + (f" × {run.loops} loops" if run.loops > 1 else "")
+    section = Section(
+        group.label if group.differs else f"{group.label}: {run.config.get('stream', 'stream')}",
+        [
+            f"Method {group.agent}; stream {stream}; {run.steps_per_task:,} env steps per task; "
+            f"seeds {', '.join(str(s) for s in group.seeds)}.",
+        ],
+    )
+    if group.differs:
+        section.paragraphs.append(
+            "Setting: " + ", ".join(f"{k}={v}" for k, v in group.differs.items()) + "."
+        )
+    loops = max(len(r.matrices) for r in group.runs)
+    matrices = Section("Success matrix (Table 1)")
+    for loop in range(loops):
+        matrices.tables.append(matrix_table(matrix_metrics(group, loop), loops=loops))
+    section.children.append(matrices)
+    seeds = len(group.runs)
+    curves = plots.task_curves_figure(group)
+    section.children.append(
+        Section(
+            "Success curves",
+            figures=[
+                _figure(
+                    index,
+                    group,
+                    "curves",
+                    "Success of every task over the stream",
+                    "Success rate of each task at every evaluation over global env steps "
+                    + ("(mean over seeds, band ± std); " if seeds > 1 else "; ")
+                    + "the task's own training visits shaded orange, other visits in "
+                    "alternating grey.",
+                    curves,
+                )
+            ],
+        )
+    )
+    published = published_curve() if options.published else None
+    average = plots.average_success_figure(group, published)
+    caption = (
+        "Average success over the evaluated tasks, P(t) of eq. (1), against tasks trained "
+        "(global step / Δ), "
+        + ("every seed, the mean and a ± std band across seeds. " if seeds > 1 else "one seed. ")
+    )
+    if published is not None:
+        caption += (
+            "Grey: the authors' published LEGION curve (easy-to-hard stream, average over its "
+            "ten tasks, mean ± std of 3 seeds, 1M steps per task) over the same number of "
+            "tasks; it is a reference for the shape, not the same stream or budget unless the "
+            "run is the paper preset."
+        )
+    section.children.append(
+        Section(
+            "Average success",
+            figures=[_figure(index, group, "average", "Average success P(t)", caption, average)],
+        )
+    )
+    ratio = plots.data_ratio_figure(group)
+    section.children.append(
+        Section(
+            "Data ratio (Fig. 4b)",
+            figures=[
+                _figure(
+                    index,
+                    group,
+                    "data-ratio",
+                    "Data ratio in the training batches",
+                    "Each task's share of the transitions in the sampled training batches, as "
+                    "the replay buffer recorded it (data_ratio in the run), over global env steps.",
+                    ratio,
+                )
+            ],
+        )
+    )
+    section.children += _knowledge_sections(index, group, options)
+    return section
+
+
+def make_report(runs: Sequence[RunRecord], options: ReportOptions | None = None) -> Report:
+    """The report of already loaded runs."""
+    options = options or ReportOptions()
+    if not runs:
+        raise LegionError("no runs given")
+    groups = group_runs(runs)
+    sections: list[Section] = []
+    if len(groups) > 1:
+        sections.append(Section("Methods compared", tables=[comparison_table(groups)]))
+    sections += [_group_section(i, g, options) for i, g in enumerate(groups)]
+    methods = ", ".join(dict.fromkeys(g.agent for g in groups))
+    title = options.title or f"LEGION report: {methods}"
+    paragraphs = [
+        f"{len(runs)} run(s) in {len(groups)} group(s); runs of one method and setting are "
+        "seeds of one group. Runs:"
+    ]
+    items = [_run_line(r) for r in runs]
+    return Report(title=title, paragraphs=paragraphs, sections=sections, items=items)
+
+
+def build_report(
+    paths: Sequence[str | Path], out: str | Path, options: ReportOptions | None = None
+) -> dict[str, Path]:
+    """Read the runs at ``paths`` (run folders or run summaries) and write the report into
+    ``out``: ``report.html`` (self-contained), ``report.md`` and ``figures/``."""
+    report = make_report(load_runs(paths), options)
+    return write_report(report, Path(out))

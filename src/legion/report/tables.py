@@ -1,0 +1,268 @@
+"""The report's numbers: success matrices, their metrics and the comparison of methods.
+
+Every metric comes from :mod:`legion.metrics`; this module only stacks the seeds of a
+group, calls the metric functions and formats the results as :class:`Table` objects that
+the HTML and Markdown writers render.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from legion.metrics import (
+    SeedSummary,
+    aggregate_seeds,
+    average_success,
+    forgetting,
+    forward_transfer,
+    mean_forgetting,
+    mean_forward_transfer,
+)
+from legion.report.runs import RunGroup, RunRecord
+
+__all__ = [
+    "MatrixMetrics",
+    "Table",
+    "comparison_table",
+    "fmt",
+    "fmt_summary",
+    "matrix_metrics",
+    "matrix_table",
+    "on_common_grid",
+    "seed_curve",
+]
+
+#: Bootstrap resamples for the seed summaries of the report (only mean and std are shown).
+_BOOTSTRAP = 1000
+
+
+@dataclass(frozen=True)
+class Table:
+    """A rendered table: header, rows of cell text, an explanatory note."""
+
+    title: str
+    header: list[str]
+    rows: list[list[str]]
+    note: str = ""
+
+
+def fmt(value: float, digits: int = 2) -> str:
+    """A number with ``digits`` decimals, ``NA`` for NaN/None."""
+    if value is None or not math.isfinite(float(value)):
+        return "NA"
+    return f"{float(value):.{digits}f}"
+
+
+def fmt_summary(
+    summary: SeedSummary, index: int | tuple[int, ...] | None = None, digits: int = 2
+) -> str:
+    """``mean ± std`` of one entry of a seed summary (just the mean for one seed)."""
+    mean = summary.mean if index is None else np.asarray(summary.mean)[index]
+    std = summary.std if index is None else np.asarray(summary.std)[index]
+    if not math.isfinite(float(mean)):
+        return "NA"
+    if not math.isfinite(float(std)):
+        return fmt(mean, digits)
+    return f"{fmt(mean, digits)} ± {fmt(std, digits)}"
+
+
+def _aggregate(values: np.ndarray) -> SeedSummary:
+    return aggregate_seeds(values, n_bootstrap=_BOOTSTRAP)
+
+
+def is_square(run: RunRecord) -> bool:
+    """Whether the run's matrices are Table 1 matrices: rows and columns the same tasks."""
+    return tuple(run.tasks) == tuple(run.stream_tasks)
+
+
+@dataclass(frozen=True)
+class MatrixMetrics:
+    """The success matrix of one loop of a group, seeds aggregated.
+
+    ``matrix`` is the per-entry mean over seeds (Table 1 prints the mean), ``matrix_std``
+    its standard deviation. ``forgetting``, ``forward_transfer`` (per task) and their
+    overall values are seed summaries of the per-seed metrics; they are ``None`` where
+    the matrix is not square in tasks or holds an NA entry.
+    """
+
+    loop: int
+    tasks: tuple[str, ...]
+    columns: tuple[str, ...]
+    n_seeds: int
+    matrix: np.ndarray
+    matrix_std: np.ndarray
+    average_row: np.ndarray
+    forgetting: SeedSummary | None
+    mean_forgetting: SeedSummary | None
+    forward_transfer: SeedSummary | None
+    mean_forward_transfer: SeedSummary | None
+
+
+def matrix_metrics(group: RunGroup, loop: int = 0) -> MatrixMetrics:
+    """Seed-aggregated success matrix of ``loop`` (0-based) with its Table 1 metrics."""
+    runs = [r for r in group.runs if loop < len(r.matrices)]
+    stack = np.stack([r.matrices[loop] for r in runs])
+    entries = _aggregate(stack)
+    first = runs[0]
+    metrics: dict[str, SeedSummary | None] = dict.fromkeys(("f", "mf", "ft", "mft"), None)
+    if is_square(first) and np.isfinite(stack).all():
+        metrics = {
+            "f": _aggregate(forgetting(stack)),
+            "mf": _aggregate(np.asarray(mean_forgetting(stack))),
+            "ft": _aggregate(forward_transfer(stack)),
+            "mft": _aggregate(np.asarray(mean_forward_transfer(stack))),
+        }
+        average_row = np.asarray(average_success(np.asarray(entries.mean)))
+    else:
+        with np.errstate(invalid="ignore"):
+            average_row = np.nanmean(np.asarray(entries.mean), axis=0)
+    return MatrixMetrics(
+        loop=loop,
+        tasks=first.tasks,
+        columns=first.stream_tasks,
+        n_seeds=len(runs),
+        matrix=np.asarray(entries.mean, dtype=float),
+        matrix_std=np.asarray(entries.std, dtype=float),
+        average_row=average_row,
+        forgetting=metrics["f"],
+        mean_forgetting=metrics["mf"],
+        forward_transfer=metrics["ft"],
+        mean_forward_transfer=metrics["mft"],
+    )
+
+
+def matrix_table(m: MatrixMetrics, loops: int = 1) -> Table:
+    """Table 1's layout: one row per evaluated task, one column per "after task", then the
+    forgetting and forward-transfer columns and the Average row."""
+    has_metrics = m.forgetting is not None
+    header = ["#", "task"] + [str(j + 1) for j in range(len(m.columns))]
+    if has_metrics:
+        header += ["Forgetting", "Forward transfer"]
+    rows = []
+    for i, task in enumerate(m.tasks):
+        row = [str(i + 1), task] + [fmt(v) for v in m.matrix[i]]
+        if has_metrics:
+            row += [fmt_summary(m.forgetting, i), fmt_summary(m.forward_transfer, i)]
+        rows.append(row)
+    average = ["", "Average"] + [fmt(v) for v in m.average_row]
+    if has_metrics:
+        average += [fmt_summary(m.mean_forgetting), fmt_summary(m.mean_forward_transfer)]
+    rows.append(average)
+    seeds = f"mean over {m.n_seeds} seeds" if m.n_seeds > 1 else "one seed"
+    loop = f", loop {m.loop + 1}" if loops > 1 else ""
+    columns = ", ".join(f"{j + 1} = {t}" for j, t in enumerate(m.columns))
+    note = (
+        f"Success of each task (rows) after training on task j (columns: {columns}); "
+        f"{seeds}. Forgetting F_i = P_i(after task i) − P_i(end), eq. (2), averaged over "
+        "tasks 1…N−1; forward transfer FT_i = mean of row i left of the diagonal, as in "
+        "Table 1, averaged over tasks 2…N; Average row: P after task j, eq. (1)."
+    )
+    if m.n_seeds > 1 and has_metrics:
+        note += " Metric columns: mean ± sample standard deviation over seeds."
+    if not has_metrics:
+        note += (
+            " (No forgetting or forward transfer: the matrix is not square in tasks or has "
+            "NA entries.)"
+        )
+    return Table(title=f"Success matrix{loop}", header=header, rows=rows, note=note)
+
+
+def on_common_grid(
+    steps: Sequence[np.ndarray], values: Sequence[np.ndarray]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Put per-seed curves on one step grid: ``(grid, stacked (n_seeds, n_grid, ...))``.
+
+    When every seed was evaluated at the same steps these are returned as they are;
+    otherwise each curve is linearly interpolated (``numpy.interp``, per column) onto the
+    union of the steps, within the range every seed covers.
+    """
+    if all(len(s) == len(steps[0]) and np.array_equal(s, steps[0]) for s in steps):
+        return np.asarray(steps[0], dtype=float), np.stack([np.asarray(v, float) for v in values])
+    grid = np.unique(np.concatenate([np.asarray(s, float) for s in steps]))
+    low = max(float(np.min(s)) for s in steps)
+    high = min(float(np.max(s)) for s in steps)
+    grid = grid[(grid >= low) & (grid <= high)]
+    out = []
+    for s, v in zip(steps, values):
+        v = np.asarray(v, float)
+        flat = v.reshape(len(s), -1)
+        cols = [np.interp(grid, s, flat[:, c]) for c in range(flat.shape[1])]
+        out.append(np.stack(cols, axis=-1).reshape((len(grid),) + v.shape[1:]))
+    return grid, np.stack(out)
+
+
+def seed_curve(group: RunGroup) -> tuple[np.ndarray, np.ndarray, SeedSummary]:
+    """Average success ``P(t)`` (eq. (1)) of every seed on one grid and its seed summary:
+    ``(steps, per-seed curves (n_seeds, n_steps), summary)``."""
+    curves = [np.asarray(average_success(r.eval_success, task_axis=-1)) for r in group.runs]
+    grid, stacked = on_common_grid([r.eval_steps for r in group.runs], curves)
+    return grid, stacked, _aggregate(stacked)
+
+
+@dataclass(frozen=True)
+class _RunNumbers:
+    final_average: float
+    forgetting: float
+    forward: float
+    wall: float
+    speed: float
+
+
+def _run_numbers(run: RunRecord, loop: int = 0) -> _RunNumbers:
+    matrix = run.matrices[loop]
+    square = is_square(run) and np.isfinite(matrix).all()
+    return _RunNumbers(
+        final_average=float(np.asarray(average_success(matrix))[-1])
+        if square
+        else float(np.nanmean(matrix[:, -1])),
+        forgetting=float(mean_forgetting(matrix)) if square else math.nan,
+        forward=float(mean_forward_transfer(matrix)) if square else math.nan,
+        wall=run.train_seconds + run.eval_seconds,
+        speed=run.global_step / run.train_seconds if run.train_seconds > 0 else math.nan,
+    )
+
+
+def comparison_table(groups: Sequence[RunGroup]) -> Table:
+    """One row per method (group): average success, forgetting, forward transfer, wall time
+    and env steps per second, each mean ± std over the group's seeds."""
+    header = [
+        "method",
+        "stream",
+        "seeds",
+        "average success P(T)",
+        "forgetting",
+        "forward transfer",
+        "wall time (s)",
+        "env steps/s",
+    ]
+    rows = []
+    for group in groups:
+        numbers = [_run_numbers(r) for r in group.runs]
+
+        def column(name: str, numbers: list[_RunNumbers] = numbers) -> SeedSummary:
+            return _aggregate(np.array([getattr(n, name) for n in numbers]))
+
+        first = group.first
+        rows.append(
+            [
+                group.label,
+                " → ".join(first.stream_tasks) + (f" × {first.loops}" if first.loops > 1 else ""),
+                ", ".join(str(s) for s in group.seeds),
+                fmt_summary(column("final_average")),
+                fmt_summary(column("forgetting")),
+                fmt_summary(column("forward")),
+                fmt_summary(column("wall"), digits=0),
+                fmt_summary(column("speed"), digits=0),
+            ]
+        )
+    note = (
+        "From the first loop's success matrix of every seed: average success after the last "
+        "task (eq. (1)), forgetting (eq. (2)) and forward transfer (Table 1's definition); "
+        "wall time = training + evaluation; env steps/s = env steps / training time. "
+        "Mean ± sample standard deviation over seeds."
+    )
+    return Table(title="Methods compared", header=header, rows=rows, note=note)
