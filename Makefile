@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-slow lint format bench clean
+.PHONY: demo test test-slow lint format bench clean system-deps
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -22,7 +22,12 @@ lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/ruff format --check src tests benchmarks
 
-test: $(STAMP) lint
+# chromium and libosmesa6 for the report-rendering and compose-video tests (apt-get, when
+# root or password-less sudo; otherwise those tests skip and say why)
+system-deps:
+	.ci/system-deps
+
+test: $(STAMP) lint system-deps
 	$(BIN)/pytest -q -m "not slow"
 
 test-slow: $(STAMP)
