@@ -1,0 +1,378 @@
+"""`legion report` on real smoke runs: files and sections, numbers from legion.metrics,
+rendering in headless Chromium, the comparison of methods, seeds, committed summaries, bad
+input."""
+
+import copy
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from legion.errors import LegionError
+from legion.metrics import (
+    aggregate_seeds,
+    average_success,
+    forgetting,
+    forward_transfer,
+    mean_forgetting,
+    mean_forward_transfer,
+)
+from legion.report import ReportOptions, build_report, load_run, make_report
+from legion.report.knowledge import select_visits
+from legion.report.reference import published_curve
+from legion.report.render import render_markdown
+from runtools import LEGION, legion
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: The smoke preset, shortened: two tasks of 600 steps, refits at 300 and 600 steps of
+#: each task (so the knowledge record covers both visits), evaluations at the task ends,
+#: small networks, one thread, no TensorBoard.
+SHORT = [
+    "steps_per_task=600",
+    "eval_every=600",
+    "warmup_steps=150",
+    "checkpoint_every=0",
+    "tensorboard=false",
+    "progress=false",
+    "threads=1",
+    "sac.hidden=32",
+    "sac.batch_size=32",
+    "legion.first_fit_step=300",
+    "legion.refit_every=300",
+    "legion.compare_z_modes=false",
+]
+
+SECTIONS = [
+    "## Methods compared",
+    "### Success matrix (Table 1)",
+    "### Success curves",
+    "### Average success",
+    "### Data ratio (Fig. 4b)",
+    "### Knowledge space: t-SNE snapshots",
+    "### Knowledge space: components over time",
+]
+
+
+@pytest.fixture(scope="session")
+def runs(tmp_path_factory):
+    """A LEGION and a fine-tuning smoke run, trained side by side in subprocesses."""
+    root = tmp_path_factory.mktemp("report-runs")
+    out = {"legion": root / "legion", "finetune": root / "finetune"}
+    env = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    procs = {
+        agent: subprocess.Popen(
+            LEGION + ["train", "--preset", "smoke", "--agent", agent, "--out", str(path)] + SHORT,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            env={**os.environ, **env},
+        )
+        for agent, path in out.items()
+    }
+    for agent, proc in procs.items():
+        _, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, f"{agent}: {err}"
+    return out
+
+
+@pytest.fixture(scope="session")
+def report(runs, tmp_path_factory):
+    """`legion report` of both runs, through the command line."""
+    out = tmp_path_factory.mktemp("report")
+    proc = legion(
+        "report",
+        str(runs["legion"]),
+        str(runs["finetune"]),
+        "--out",
+        str(out),
+        env={"OMP_NUM_THREADS": "1"},
+    )
+    return out, proc
+
+
+def _md_table(markdown: str, title: str, nth: int = 0) -> list[list[str]]:
+    """The rows (header first) of the nth Markdown table titled ``**title**``."""
+    blocks = markdown.split(f"**{title}**\n\n")
+    assert len(blocks) > nth + 1, f"no table {title!r} #{nth}"
+    lines = []
+    for line in blocks[nth + 1].splitlines():
+        if not line.startswith("|"):
+            break
+        lines.append(line)
+    return [
+        [c.strip() for c in line.strip("|").split(" | ")] for line in lines if "---" not in line
+    ]
+
+
+def _summary(run: Path) -> dict:
+    return json.loads((run / "summary.json").read_text())
+
+
+def test_report_writes_html_and_markdown_with_every_section(report):
+    out, proc = report
+    html = (out / "report.html").read_text()
+    markdown = (out / "report.md").read_text()
+    assert "report.html" in proc.stdout
+    for heading in SECTIONS:
+        assert heading in markdown, heading
+    # the Markdown twin links its figures as files next to it, every one of them written
+    links = re.findall(r"!\[[^\]]*\]\((figures/[^)]+\.png)\)", markdown)
+    assert len(links) == 5 + 3  # legion: curves, average, ratio, t-SNE, components; finetune: 3
+    for link in links:
+        data = (out / link).read_bytes()
+        assert data.startswith(b"\x89PNG"), link
+    # the HTML is self-contained: every image embedded, nothing fetched from anywhere
+    sources = re.findall(r'<img[^>]*src="([^"]*)"', html)
+    assert len(sources) == len(links)
+    assert all(s.startswith("data:image/png;base64,") for s in sources)
+    assert not re.search(r'(src|href)="(https?:|file:|//)', html)
+    for heading in SECTIONS:
+        assert heading.lstrip("# ") in html
+
+
+def test_tsne_shows_progress(report):
+    _, proc = report
+    assert "t-SNE" in proc.stderr and "projection" in proc.stderr
+
+
+def test_success_matrix_numbers_come_from_legion_metrics(report, runs):
+    out, _ = report
+    markdown = (out / "report.md").read_text()
+    summary = _summary(runs["legion"])
+    matrix = np.array(summary["matrices"][0])
+    rows = _md_table(markdown, "Success matrix", nth=0)
+    assert rows[0] == ["#", "task", "1", "2", "Forgetting", "Forward transfer"]
+    assert [r[1] for r in rows[1:]] == ["reach", "drawer-close", "Average"]
+    for i in range(2):
+        assert rows[1 + i][2:4] == [f"{v:.2f}" for v in matrix[i]]
+    f, ft = forgetting(matrix), forward_transfer(matrix)
+    assert rows[1][4] == f"{f[0]:.2f}" and rows[2][4] == "NA"
+    assert rows[1][5] == "NA" and rows[2][5] == f"{ft[1]:.2f}"
+    average = average_success(matrix)
+    assert rows[3][2:] == [f"{average[0]:.2f}", f"{average[1]:.2f}"] + [
+        f"{mean_forgetting(matrix):.2f}",
+        f"{mean_forward_transfer(matrix):.2f}",
+    ]
+    # and they agree with what the run itself wrote
+    metrics = json.loads((runs["legion"] / "metrics.json").read_text())["loops"][0]
+    assert rows[3][4] == f"{metrics['mean_forgetting']:.2f}"
+
+
+def test_comparison_table_has_one_row_per_method(report, runs):
+    out, _ = report
+    rows = _md_table((out / "report.md").read_text(), "Methods compared")
+    assert rows[0][:4] == ["method", "stream", "seeds", "average success P(T)"]
+    assert [r[0] for r in rows[1:]] == ["legion", "finetune"]
+    for row, agent in zip(rows[1:], ["legion", "finetune"]):
+        s = _summary(runs[agent])
+        matrix = np.array(s["matrices"][0])
+        assert row[1] == "reach → drawer-close" and row[2] == "0"
+        assert row[3] == f"{average_success(matrix)[-1]:.2f}"
+        assert row[4] == f"{mean_forgetting(matrix):.2f}"
+        assert row[5] == f"{mean_forward_transfer(matrix):.2f}"
+        assert row[6] == f"{s['train_seconds'] + s['eval_seconds']:.0f}"
+        assert row[7] == f"{s['global_step'] / s['train_seconds']:.0f}"
+
+
+def _chromium() -> str | None:
+    return shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+CHROMIUM_FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+#: Appended to a copy of the report: after the load event, writes "complete/total" images.
+IMAGE_PROBE = """<pre id="image-probe">pending</pre><script>
+window.addEventListener("load", () => {
+  const images = Array.from(document.images);
+  const ok = images.filter((i) => i.complete && i.naturalWidth > 0 && i.naturalHeight > 0);
+  document.getElementById("image-probe").textContent = "images " + ok.length + "/" + images.length;
+});
+</script>"""
+
+
+def _run_chromium(binary: str, *args: str) -> subprocess.CompletedProcess:
+    with tempfile.TemporaryDirectory() as profile:
+        return subprocess.run(
+            [binary, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", *args],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+
+
+def test_html_renders_in_chromium_with_every_image_loaded(report, tmp_path):
+    binary = _chromium()
+    if binary is None:
+        pytest.skip("chromium not found (Debian: apt-get install chromium; .ci/system-deps)")
+    out, _ = report
+    html = (out / "report.html").read_text()
+    n_images = html.count("<img ")
+    probe = tmp_path / "probe.html"
+    probe.write_text(html.replace("</body>", IMAGE_PROBE + "</body>"))
+    dom = _run_chromium(binary, "--virtual-time-budget=10000", "--dump-dom", probe.as_uri())
+    found = re.search(r'id="image-probe">images (\d+)/(\d+)<', dom.stdout)
+    assert found, dom.stderr[-2000:]
+    assert int(found.group(1)) == int(found.group(2)) == n_images == 8
+    # a screenshot of the report itself, which must show something
+    shot = tmp_path / "report.png"
+    proc = _run_chromium(
+        binary, f"--screenshot={shot}", "--window-size=1200,3000", (out / "report.html").as_uri()
+    )
+    assert shot.is_file(), proc.stderr[-2000:]
+    from matplotlib.image import imread
+
+    pixels = imread(shot)[..., :3]
+    assert pixels.shape[:2] == (3000, 1200)
+    assert pixels.std() > 0.05, "screenshot is blank"
+    ink = (pixels.min(axis=-1) < 0.9).mean()
+    assert 0.02 < ink < 0.9, f"share of non-white pixels {ink:.3f}"
+    # the figures are drawn: some pixels carry the plots' colours, not only grey text
+    colourful = (pixels.max(axis=-1) - pixels.min(axis=-1) > 0.3).mean()
+    assert colourful > 0.005
+
+
+def _with_seed(summary: dict, seed: int, matrix: list[list[float]]) -> dict:
+    other = copy.deepcopy(summary)
+    other["config"]["config"]["seed"] = seed
+    other["matrices"] = [matrix]
+    return other
+
+
+def test_seeds_of_one_setting_are_aggregated(runs, tmp_path):
+    summary = _summary(runs["legion"])
+    a = [[1.0, 0.5], [0.0, 1.0]]
+    b = [[0.5, 0.5], [0.5, 0.0]]
+    for seed, m in [(3, a), (4, b)]:
+        (tmp_path / f"seed{seed}.json").write_text(json.dumps(_with_seed(summary, seed, m)))
+    report = make_report(
+        [load_run(tmp_path / "seed4.json"), load_run(tmp_path / "seed3.json")],
+        ReportOptions(tsne_snapshots=0, progress=False),
+    )
+    markdown = render_markdown(report)
+    assert "Methods compared" not in markdown  # one group
+    rows = _md_table(markdown, "Success matrix")
+    stack = np.array([a, b])
+    mean = stack.mean(axis=0)
+    assert rows[1][2:4] == [f"{v:.2f}" for v in mean[0]]
+    assert rows[2][2:4] == [f"{v:.2f}" for v in mean[1]]
+    f = aggregate_seeds(forgetting(stack))
+    assert rows[1][4] == f"{f.mean[0]:.2f} ± {f.std[0]:.2f}" == "0.25 ± 0.35"
+    ft = aggregate_seeds(forward_transfer(stack))
+    assert rows[2][5] == f"{ft.mean[1]:.2f} ± {ft.std[1]:.2f}"
+    assert "seeds 3, 4" in markdown
+    # the same seed twice is a mix-up
+    with pytest.raises(LegionError, match="same seed 3"):
+        make_report([load_run(tmp_path / "seed3.json"), load_run(tmp_path / "seed3.json")])
+
+
+def test_committed_summary_and_run_folder_in_one_report(runs, tmp_path):
+    committed = ROOT / "results" / "quick" / "finetune-seed0.json"
+    paths = build_report(
+        [committed, runs["finetune"]], tmp_path, ReportOptions(tsne_snapshots=0, progress=False)
+    )
+    markdown = paths["markdown"].read_text()
+    rows = _md_table(markdown, "Methods compared")
+    # two fine-tuning groups (different streams), told apart by their settings
+    assert [r[0].split(" (")[0] for r in rows[1:]] == ["finetune", "finetune"]
+    assert rows[1][0].startswith("finetune (stream=reach,drawer-close,button-press")
+    assert rows[1][4] == "1.00"  # the committed run forgot both tasks it learned
+    quick = _md_table(markdown, "Success matrix", nth=0)
+    assert [r[1] for r in quick[1:]] == ["reach", "drawer-close", "button-press", "Average"]
+    assert [r[5] for r in quick[1:]] == ["1.00", "1.00", "NA", "1.00"]  # forgetting
+
+
+def test_select_visits_follows_fig3():
+    assert select_visits(10, 5) == [1, 3, 5, 7, 9]  # after 2, 4, 6, 8 and 10 tasks
+    assert select_visits(2, 5) == [0, 1]
+    assert select_visits(6, 1) == [5]
+    assert select_visits(0, 5) == []
+
+
+def test_published_curve_is_shipped_with_its_provenance():
+    curve = published_curve()
+    assert curve.steps.shape == (1000,) and curve.steps[0] == 0 and curve.steps[-1] == 10_000_000
+    assert np.all(np.diff(curve.steps) > 0)
+    assert ((curve.mean >= 0) & (curve.mean <= 1)).all()
+    assert curve.mean[-1] == pytest.approx(0.8333, abs=1e-4)
+    provenance = (ROOT / "src/legion/report/data/PROVENANCE.md").read_text()
+    assert "1423f2f869a4ab7be969467b1efc18f2c7deec0a" in provenance
+
+
+def test_help_does_not_load_plotting_or_tsne():
+    code = (
+        "import sys, legion.cli; legion.cli.build_parser(); "
+        "print(any(m.split('.')[0] in ('matplotlib', 'sklearn') for m in sys.modules))"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.stdout.strip() == "False", proc.stderr
+
+
+# --- bad input ------------------------------------------------------------------------
+
+
+def _error(*paths: str) -> str:
+    proc = legion("report", *paths, "--out", tempfile.mkdtemp(), check=False)
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr
+    return proc.stderr
+
+
+def test_empty_folder_and_not_a_run_folder(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert f"{empty}: the folder is empty, not a run folder" in _error(str(empty))
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("hello")
+    assert f"{other}: not a run folder (no config.json)" in _error(str(other))
+    assert "no such run folder or summary file" in _error(str(tmp_path / "missing"))
+
+
+def test_unfinished_run_folder(runs, tmp_path):
+    unfinished = tmp_path / "unfinished"
+    unfinished.mkdir()
+    shutil.copy(runs["finetune"] / "config.json", unfinished / "config.json")
+    assert "has not finished (no summary.json)" in _error(str(unfinished))
+
+
+@pytest.mark.parametrize(
+    ("edit", "field"),
+    [
+        (lambda s: s.pop("evals"), "evals"),
+        (lambda s: s["config"]["config"].pop("agent"), "config.config.agent"),
+        (lambda s: s["stream"].pop("steps_per_task"), "stream.steps_per_task"),
+        (lambda s: s["data_ratio"].pop("rows"), "data_ratio.rows"),
+        (lambda s: s["evals"][1]["success"].pop("reach"), "evals[1].success"),
+        (lambda s: s["config"]["config"].update(seed="zero"), "config.config.seed"),
+    ],
+)
+def test_summary_missing_a_field_names_file_and_field(runs, tmp_path, edit, field):
+    summary = _summary(runs["finetune"])
+    edit(summary)
+    path = tmp_path / "broken.json"
+    path.write_text(json.dumps(summary))
+    message = _error(str(path))
+    assert str(path) in message and f"'{field}'" in message, message
+
+
+def test_summary_that_is_not_json(tmp_path):
+    path = tmp_path / "broken.json"
+    path.write_text("{not json")
+    assert f"{path}: not valid JSON" in _error(str(path))
