@@ -176,6 +176,34 @@ def test_run_folder_policy_goes_through_the_deployment_loader(tmp_path):
         load_policy(str(tmp_path))
 
 
+def test_a_smoke_trained_agent_runs_a_whole_command_and_writes_its_record(
+    smoke_agent_run, tmp_path, capsys
+):
+    """`legion compose "clean the table" --policy RUN_DIR`: the frozen smoke-trained agent
+    acts on every subtask in one shared scene and the knowledge component it used is
+    recorded per subtask (success is not expected from a smoke-trained agent)."""
+    from legion.cli import main
+    from legion.deploy.agents import load_frozen_agent
+
+    out = tmp_path / "compose"
+    args = ["compose", "clean the table", "--policy", str(smoke_agent_run), "--mode", "recall"]
+    args += ["--max-steps", "20", "--format", "json", "--no-timeline", "--out", str(out)]
+    code = main(args)
+    assert code in (0, 1)
+    record = json.loads((out / "record.json").read_text())
+    assert json.loads(capsys.readouterr().out) == record
+    assert record["plan"] == "clean-the-table" and record["scene"] == "table"
+    assert record["policy"] == f"{smoke_agent_run} (legion at step 800, z recall)"
+    subtasks = record["subtasks"]
+    assert [s["task"] for s in subtasks] == [f"table/{s.task}" for s in CLEAN.steps]
+    assert [s["instruction"] for s in subtasks] == [CLEAN.instruction(s) for s in CLEAN.steps]
+    assert all(1 <= s["steps"] <= 20 and s["note"] == "" for s in subtasks)
+    ids = {int(i) for i in load_frozen_agent(smoke_agent_run).component_ids()}
+    assert all(s["knowledge_component"] in ids for s in subtasks)
+    assert record["env_steps"] == sum(s["steps"] + s["return_steps"] for s in subtasks)
+    assert record["success"] == (code == 0)
+
+
 def test_unknown_subtask_for_the_scene():
     with pytest.raises(LegionError, match="has no subtask 'coffee-push'"):
         Executor("table", ["coffee-push"], ExpertPolicy())
