@@ -376,3 +376,61 @@ def test_summary_that_is_not_json(tmp_path):
     path = tmp_path / "broken.json"
     path.write_text("{not json")
     assert f"{path}: not valid JSON" in _error(str(path))
+
+
+def _two_loop_summary(summary: dict) -> dict:
+    """The LEGION run's summary turned into a two-loop stream with chosen curves: task
+    visits of 600 steps, evaluated at 300 and 600 steps of each visit."""
+    out = copy.deepcopy(summary)
+    out["stream"]["loops"] = 2
+    curves = {  # success of (reach, drawer-close) at the evaluations of visits 1..4
+        0: [(0.2, 0.0), (0.6, 0.0)],
+        1: [(0.4, 0.2), (0.2, 0.4)],
+        2: [(0.8, 0.2), (1.0, 0.2)],
+        3: [(0.6, 0.8), (0.6, 1.0)],
+    }
+    tasks = out["stream"]["tasks"]
+    out["evals"] = [
+        {
+            "step": 600 * visit + 300 * (k + 1),
+            "visit": visit,
+            "loop": visit // 2,
+            "position": visit % 2,
+            "trained_task": tasks[visit % 2],
+            "step_in_task": 300 * (k + 1),
+            "end_of_task": k == 1,
+            "success": dict(zip(tasks, values)),
+        }
+        for visit, points in curves.items()
+        for k, values in enumerate(points)
+    ]
+    out["matrices"] = [
+        [[curves[2 * loop + j][1][i] for j in range(2)] for i in range(2)] for loop in range(2)
+    ]
+    return out
+
+
+def test_fewshot_improvement_table_matches_eq4(runs, tmp_path):
+    from legion.train.results import compute_metrics
+
+    summary = _two_loop_summary(_summary(runs["legion"]))
+    path = tmp_path / "two-loops.json"
+    path.write_text(json.dumps(summary))
+    markdown = render_markdown(make_report([load_run(path)], ReportOptions(tsne_snapshots=0)))
+    rows = _md_table(markdown, "Few-shot improvement (Extended Data Table 2)")
+    assert rows[0] == ["task", "loop 1 → 2 (%)"]
+    # each visit's curve starts from the last evaluation before the visit (0 for the very
+    # first one), then its own evaluations at 300 and 600 steps; trapezoidal areas by hand
+    reach_1 = 300 * (0.0 + 0.2) / 2 + 300 * (0.2 + 0.6) / 2
+    reach_2 = 300 * (0.2 + 0.8) / 2 + 300 * (0.8 + 1.0) / 2
+    drawer_1 = 300 * (0.0 + 0.2) / 2 + 300 * (0.2 + 0.4) / 2  # starts at 0.0 (step 600)
+    drawer_2 = 300 * (0.2 + 0.8) / 2 + 300 * (0.8 + 1.0) / 2
+    f_reach = 100 * (reach_2 - reach_1) / 600
+    f_drawer = 100 * (drawer_2 - drawer_1) / 600
+    assert rows[1] == ["reach", f"{f_reach:.2f}"]
+    assert rows[2] == ["drawer-close", f"{f_drawer:.2f}"]
+    assert rows[3] == ["Average", f"{(f_reach + f_drawer) / 2:.2f}"]
+    # the same numbers as the training code's own metrics.json computation
+    own = compute_metrics(summary)["fewshot_improvement"]
+    assert f"{100 * own['reach']['1->2']:.2f}" == rows[1][1]
+    assert f"{100 * own['drawer-close']['1->2']:.2f}" == rows[2][1]

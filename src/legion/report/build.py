@@ -18,7 +18,7 @@ from legion.report import plots
 from legion.report.reference import published_curve
 from legion.report.render import FigureItem, Report, Section, write_report
 from legion.report.runs import RunGroup, RunRecord, group_runs, load_runs
-from legion.report.tables import comparison_table, matrix_metrics, matrix_table
+from legion.report.tables import comparison_table, fewshot_table, matrix_metrics, matrix_table
 
 __all__ = ["ReportOptions", "build_report", "make_report"]
 
@@ -153,6 +153,9 @@ def _group_section(index: int, group: RunGroup, options: ReportOptions) -> Secti
     for loop in range(loops):
         matrices.tables.append(matrix_table(matrix_metrics(group, loop), loops=loops))
     section.children.append(matrices)
+    improvement = fewshot_table(group)
+    if improvement is not None:
+        section.children.append(Section("Few-shot improvement", tables=[improvement]))
     seeds = len(group.runs)
     curves = plots.task_curves_figure(group)
     section.children.append(

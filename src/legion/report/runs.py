@@ -97,6 +97,9 @@ class RunRecord:
         matrices: one success matrix per loop, shape (n_tasks, n_stream_tasks), NaN = NA.
         eval_steps: global step of every evaluation, shape (n_evals,).
         eval_success: success of every task at every evaluation, shape (n_evals, n_tasks).
+        eval_loops: the loop (0-based) each evaluation was made in, shape (n_evals,).
+        eval_trained: the task being trained at each evaluation.
+        eval_step_in_task: steps into that task's visit at each evaluation, (n_evals,).
         ratio_steps: env steps of the data-ratio records, shape (n_records,).
         ratio_shares: each task's share of the sampled batches, shape (n_records, n_tasks).
         global_step: env steps trained.
@@ -116,6 +119,9 @@ class RunRecord:
     matrices: tuple[np.ndarray, ...]
     eval_steps: np.ndarray
     eval_success: np.ndarray
+    eval_loops: np.ndarray
+    eval_trained: tuple[str, ...]
+    eval_step_in_task: np.ndarray
     ratio_steps: np.ndarray
     ratio_shares: np.ndarray
     global_step: int
@@ -187,10 +193,14 @@ def _summary_to_record(data: Any, source: str, path: Path, knowledge: Path | Non
     evals = _get(data, "evals", source, list)
     if not evals:
         raise LegionError(f"{source}: field 'evals' is empty (the run evaluated nothing)")
-    steps, success = [], []
+    steps, success, loops_of, trained, in_task = [], [], [], [], []
     for k, record in enumerate(evals):
-        step = _get(record, "step", f"{source}: evals[{k}]", int)
-        values = _get(record, "success", f"{source}: evals[{k}]", dict)
+        where = f"{source}: evals[{k}]"
+        step = _get(record, "step", where, int)
+        values = _get(record, "success", where, dict)
+        loops_of.append(_get(record, "loop", where, int))
+        trained.append(_get(record, "trained_task", where, str))
+        in_task.append(_get(record, "step_in_task", where, int))
         missing = [t for t in tasks if t not in values]
         if missing:
             raise LegionError(f"{source}: field 'evals[{k}].success' has no entry '{missing[0]}'")
@@ -229,6 +239,9 @@ def _summary_to_record(data: Any, source: str, path: Path, knowledge: Path | Non
         matrices=tuple(matrices),
         eval_steps=np.array(steps, dtype=float),
         eval_success=np.array(success, dtype=float),
+        eval_loops=np.array(loops_of, dtype=int),
+        eval_trained=tuple(trained),
+        eval_step_in_task=np.array(in_task, dtype=float),
         ratio_steps=ratio_steps,
         ratio_shares=ratio,
         global_step=_get(data, "global_step", source, int),

@@ -17,6 +17,7 @@ from legion.metrics import (
     SeedSummary,
     aggregate_seeds,
     average_success,
+    fewshot_improvement,
     forgetting,
     forward_transfer,
     mean_forgetting,
@@ -28,6 +29,8 @@ __all__ = [
     "MatrixMetrics",
     "Table",
     "comparison_table",
+    "fewshot_table",
+    "loop_curves",
     "fmt",
     "fmt_summary",
     "matrix_metrics",
@@ -266,3 +269,66 @@ def comparison_table(groups: Sequence[RunGroup]) -> Table:
         "Mean ± sample standard deviation over seeds."
     )
     return Table(title="Methods compared", header=header, rows=rows, note=note)
+
+
+def loop_curves(run: RunRecord, task: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Success of ``task`` during each of its visits, one ``(step_in_task, success)`` per
+    loop (Fig. 4c–g): the evaluations made while the task trained, preceded by the last
+    evaluation before the visit as its value at step 0 (0.0 when there is none)."""
+    column = run.tasks.index(task)
+    out = []
+    for loop in range(run.loops):
+        rows = [
+            k
+            for k in range(len(run.eval_steps))
+            if run.eval_loops[k] == loop and run.eval_trained[k] == task
+        ]
+        if not rows:
+            out.append((np.zeros(0), np.zeros(0)))
+            continue
+        start = run.eval_steps[rows[0]] - run.eval_step_in_task[rows[0]]
+        before = np.flatnonzero(run.eval_steps <= start)
+        first = run.eval_success[before[-1], column] if before.size else 0.0
+        steps = np.concatenate([[0.0], run.eval_step_in_task[rows]])
+        success = np.concatenate([[first], run.eval_success[rows, column]])
+        out.append((steps, success))
+    return out
+
+
+def fewshot_table(group: RunGroup) -> Table | None:
+    """Few-shot improvement f of eq. (4) between the loops of a repeated stream, per task
+    and averaged, in percent (Extended Data Table 2); ``None`` for a single loop."""
+    first = group.first
+    if first.loops < 2:
+        return None
+    pairs = [(a, b) for a in range(first.loops) for b in range(a + 1, first.loops)]
+    tasks = [t for t in first.stream_tasks if t in first.tasks]
+    values = np.full((len(group.runs), len(tasks), len(pairs)), np.nan)
+    for s, run in enumerate(group.runs):
+        for i, task in enumerate(tasks):
+            curves = loop_curves(run, task)
+            for p, (a, b) in enumerate(pairs):
+                (sa, pa), (sb, pb) = curves[a], curves[b]
+                if len(sa) >= 2 and np.array_equal(sa, sb):
+                    values[s, i, p] = float(fewshot_improvement(sa, pa, pb, run.steps_per_task))
+    per_task = _aggregate(100 * values)
+    with np.errstate(invalid="ignore"):
+        task_mean = np.nanmean(100 * values, axis=1) if tasks else np.full((1, len(pairs)), np.nan)
+    average = _aggregate(task_mean)
+    header = ["task"] + [f"loop {a + 1} → {b + 1} (%)" for a, b in pairs]
+    rows = [
+        [task] + [fmt_summary(per_task, (i, p)) for p in range(len(pairs))]
+        for i, task in enumerate(tasks)
+    ]
+    rows.append(["Average"] + [fmt_summary(average, p) for p in range(len(pairs))])
+    note = (
+        "f = (∫ P_later dt − ∫ P_earlier dt) / (T · P_max), eq. (4), in percent: the area "
+        "under the task's success curve during its visit in the later loop minus that in "
+        "the earlier loop, over the task's budget T (trapezoidal, P_max = 1). NA where the "
+        "two visits were not evaluated at the same steps."
+    )
+    if len(group.runs) > 1:
+        note += " Mean ± sample standard deviation over seeds."
+    return Table(
+        title="Few-shot improvement (Extended Data Table 2)", header=header, rows=rows, note=note
+    )
