@@ -5,6 +5,7 @@ drives its hooks the way the learner does, and checks the mechanism: PackNet's f
 A-GEM's projection, EWC's Fisher and the L2/EWC penalties, the reservoir agent's buffer.
 """
 
+import json
 from types import SimpleNamespace
 
 import numpy as np
@@ -402,3 +403,64 @@ def test_reservoir_agent_keeps_a_uniform_sample_and_caps_each_task_at_half():
     for tasks in [None, [0, 1], [2, 3]]:
         b = buffer.sample(64, tasks=tasks)
         assert np.bincount(b.task, minlength=4).max() <= 32
+
+
+# ---------------------------------------------------------------------------- config route
+
+OPTION_CLASSES = {
+    "l2": L2,
+    "ewc": EWC,
+    "packnet": PackNet,
+    "agem": AGEM,
+    "reservoir": Reservoir,
+    "perfect_memory": PerfectMemory,
+}
+
+
+@pytest.mark.parametrize("section", sorted(OPTION_CLASSES))
+def test_each_method_section_mirrors_its_constructor(section):
+    import dataclasses
+    import inspect
+
+    from legion.agents.options import MethodConfig
+
+    options = getattr(MethodConfig(), section)
+    params = inspect.signature(OPTION_CLASSES[section].__init__).parameters
+    given = {n: p.default for n, p in params.items() if n != "self"}
+    assert dataclasses.asdict(options) == given
+
+
+def test_method_override_reaches_the_method_and_the_run_config(tmp_path):
+    from legion.train.config import TrainConfig, resolve_config
+    from legion.train.lifelong import Learner
+
+    cfg = resolve_config("smoke", ["agent=ewc", "method.ewc.coef=123", "threads=1"])
+    assert cfg.method.ewc.coef == 123.0 and cfg.method.l2.coef == 1e5
+    learner = Learner(cfg, tmp_path / "run")
+    assert isinstance(learner.method, EWC) and learner.method.coef == 123.0
+    recorded = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert recorded["config"]["method"]["ewc"]["coef"] == 123.0
+    assert TrainConfig.from_dict(recorded["config"]).method.ewc.coef == 123.0
+    cfg = resolve_config("smoke", ["agent=packnet", "method.packnet.clipnorm=none"])
+    assert cfg.method.packnet.clipnorm is None
+
+
+def test_bad_method_keys_are_refused_with_the_valid_ones():
+    from legion.errors import LegionError
+    from legion.train.config import resolve_config
+
+    with pytest.raises(
+        LegionError, match=r"unknown config key 'method.ewc.lambda'.*method\.ewc\.coef"
+    ):
+        resolve_config("smoke", ["agent=ewc", "method.ewc.lambda=1"])
+    with pytest.raises(LegionError, match=r"method.agem.memory_batch=.*expected int"):
+        resolve_config("smoke", ["method.agem.memory_batch=many"])
+
+
+def test_run_configs_without_the_new_sections_load_with_defaults():
+    from legion.train.config import TrainConfig
+
+    old = TrainConfig().to_dict()
+    del old["method"], old["mode"]
+    cfg = TrainConfig.from_dict(old)
+    assert cfg.mode == "lifelong" and cfg.method.agem.memory_per_task == 10_000

@@ -19,6 +19,8 @@ plus two switches, ``reset_optimizer`` (re-create Adam at each task switch, as t
 and ``reset_buffer`` (empty the replay buffer at each task switch, as plain fine-tuning does).
 
 A method is registered by name in :data:`METHODS`; ``legion train --agent NAME`` picks it.
+``modes`` says which training modes it runs in: ``lifelong`` (:mod:`legion.train.lifelong`)
+and/or ``multitask`` (:mod:`legion.train.multitask`).
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ class Method:
     help: ClassVar[str] = "plain SAC, replay kept across tasks"
     reset_optimizer: ClassVar[bool] = True
     reset_buffer: ClassVar[bool] = False
+    modes: ClassVar[tuple[str, ...]] = ("lifelong",)
 
     def __init__(self, **options: Any) -> None:
         if options:
@@ -106,6 +109,7 @@ class Method:
             "name": self.name,
             "reset_optimizer": self.reset_optimizer,
             "reset_buffer": self.reset_buffer,
+            "modes": list(self.modes),
         }
 
 

@@ -121,6 +121,15 @@ class SAC:
         fused = self.device.type in ("cpu", "cuda")
         self.optimizer = torch.optim.Adam(self.parameters(), lr=self.cfg.lr, fused=fused)
 
+    def replace_networks(self, actor: nn.Module, critic: nn.Module) -> None:
+        """Use other networks of the same call signature as the MLPs (e.g. FiLM- or
+        CARE-conditioned ones): ``actor(x) -> (1, B, 2|A|)`` and ``critic(x) -> (2, B, 1)`` for
+        ``x`` of shape ``(B, in)``. The targets are copied and Adam is re-created."""
+        self.actor = actor.to(self.device)
+        self.critic = critic.to(self.device)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.reset_optimizer()
+
     def add_parameters(self, params: list[nn.Parameter]) -> None:
         """Parameters a method wants trained by the same optimiser (e.g. a FiLM layer)."""
         self.extra_params.extend(params)

@@ -178,10 +178,32 @@ def _table(rows: list[list[str]], left: int = 1) -> str:
     return "\n".join(lines)
 
 
+def _run_multitask(args: argparse.Namespace) -> int:
+    """A multi-task run's one-column matrix: success per task and its average (forgetting
+    and forward transfer need a task order, which a multi-task run has not)."""
+    from legion.metrics.io import read_multitask_matrix
+
+    tasks, success = read_multitask_matrix(args.source)
+    average = float(success.mean())
+    if args.format == "json":
+        out = {"file": str(args.source), "mode": "multitask", "tasks": list(tasks)}
+        print(json.dumps(out | {"success": success.tolist(), "average_success": average}))
+        return 0
+    rows = [["#", "task", "success"]]
+    rows += [[str(i + 1), t, _fmt(v, args.digits)] for i, (t, v) in enumerate(zip(tasks, success))]
+    rows.append(["", "Average", _fmt(average, args.digits)])
+    print(f"{args.source}: {len(tasks)} tasks trained at once (multi-task)")
+    print()
+    print(_table(rows, left=2))
+    return 0
+
+
 def _run_matrix(args: argparse.Namespace) -> int:
-    from legion.metrics.io import read_success_matrix
+    from legion.metrics.io import is_multitask_matrix, read_success_matrix
     from legion.metrics.lifelong import lifelong_metrics
 
+    if is_multitask_matrix(args.source):
+        return _run_multitask(args)
     matrix = read_success_matrix(args.source)
     result = lifelong_metrics(matrix)
     if args.format == "json":

@@ -153,6 +153,37 @@ def read_success_matrix(path: str | Path) -> SuccessMatrix:
     return SuccessMatrix(tuple(tasks), values, source=str(path))
 
 
+#: The one column of a multi-task run's success matrix (every task trained at once).
+MULTITASK_COLUMN = "all-tasks"
+
+
+def is_multitask_matrix(path: str | Path) -> bool:
+    """Whether the file's header is ``task, all-tasks`` (a multi-task run's matrix)."""
+    rows = list(_rows(Path(path)))
+    return bool(rows) and _header(Path(path), *rows[0])[1:] == [MULTITASK_COLUMN]
+
+
+def read_multitask_matrix(path: str | Path) -> tuple[tuple[str, ...], FloatArray]:
+    """Read a multi-task run's success matrix: one row per task, one ``all-tasks`` column
+    (success after training on every task at once). Returns ``(tasks, success)``."""
+    path = Path(path)
+    rows = list(_rows(path))
+    if not rows or _header(path, *rows[0])[1:] != [MULTITASK_COLUMN]:
+        raise LegionError(f"{path}: expected the header 'task,{MULTITASK_COLUMN}'")
+    tasks, values = [], []
+    for line, cells in rows[1:]:
+        if not cells[0]:
+            raise LegionError(f"{path}: line {line}, column 1: empty task name")
+        if len([c for c in cells[1:] if c]) != 1:
+            raise LegionError(f"{path}: line {line} (task '{cells[0]}'): expected one value")
+        where = f"{path}: line {line}, column '{MULTITASK_COLUMN}' (task '{cells[0]}')"
+        values.append(_number(cells[1], where, 0.0, 1.0))
+        tasks.append(cells[0])
+    if not tasks:
+        raise LegionError(f"{path}: no task rows")
+    return tuple(tasks), np.array(values)
+
+
 def write_success_matrix(
     matrix: SuccessMatrix, path: str | Path, label: str = "task", digits: int | None = None
 ) -> None:

@@ -16,9 +16,19 @@ AGENTS_MARK = "@AGENTS@"
 
 
 def _agents_help() -> str:
+    """Every agent with its one-line description, lifelong agents first, then multi-task."""
     from legion.agents import METHODS
+    from legion.train.lifelong import agents_for_mode
 
-    return "\n".join(f"  {name:<16}{cls.help}" for name, cls in sorted(METHODS.items()))
+    heads = {
+        "lifelong": "lifelong (tasks one after another; --agent NAME):",
+        "multitask": "multi-task (all tasks at once; --mode multitask --agent NAME):",
+    }
+    lines = []
+    for mode, head in heads.items():
+        lines.append(head)
+        lines += [f"  {name:<16}{METHODS[name].help}" for name in agents_for_mode(mode)]
+    return "\n".join(lines)
 
 
 class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
@@ -31,9 +41,10 @@ class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "train",
-        help="train a lifelong run (or resume one)",
-        description="Train an agent on a task stream; every run writes a self-describing "
-        "folder (config, logs, curves, success matrix, metrics, checkpoints, report).",
+        help="train a lifelong or multi-task run (or resume one)",
+        description="Train an agent on a task stream, one task after another (lifelong) or "
+        "all tasks at once (--mode multitask); every run writes a self-describing folder "
+        "(config, logs, curves, success matrix, metrics, checkpoints, report).",
         epilog=f"agents (--agent NAME or agent=NAME):\n{AGENTS_MARK}\n\n"
         "overrides are key=value pairs, e.g. steps_per_task=20000 sac.batch_size=256 "
         "replay.policy=fifo; `legion train --help-config` lists every key.",
@@ -42,6 +53,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides")
     p.add_argument("--preset", default="quick", help="paper, quick (default) or smoke")
     p.add_argument("--agent", help="continual-learning method (see --list-agents)")
+    p.add_argument(
+        "--mode",
+        choices=["lifelong", "multitask"],
+        help="lifelong (default: tasks one after another) or multitask (all tasks at once)",
+    )
     p.add_argument("--out", help="run folder to create (default: runs/PRESET-AGENT-seedN)")
     p.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR")
     p.add_argument("--seed", type=int, help="shorthand for seed=N")
@@ -59,18 +75,22 @@ def cmd_train(args: argparse.Namespace) -> int:
         print(_agents_help())
         return 0
     if args.help_config:
-        for key, (typ, doc) in all_keys().items():
+        keys = all_keys()
+        width = max(map(len, keys)) + 2
+        for key, (typ, doc) in keys.items():
             name = getattr(typ, "__name__", str(typ))
-            print(f"{key:<28}{name:<12}{doc}")
+            print(f"{key:<{width}}{name:<14}{doc}")
         print("\npresets: " + "; ".join(f"{k}: {v}" for k, v in PRESET_HELP.items()))
         return 0
     overrides = list(args.overrides)
     if args.agent:
         overrides.append(f"agent={args.agent}")
+    if args.mode:
+        overrides.append(f"mode={args.mode}")
     if args.seed is not None:
         overrides.append(f"seed={args.seed}")
 
-    from legion.train.lifelong import Learner
+    from legion.train.lifelong import make_learner
 
     if args.resume:
         run_dir = Path(args.resume)
@@ -85,29 +105,33 @@ def cmd_train(args: argparse.Namespace) -> int:
         if overrides:
             from legion.train.config import apply_overrides
 
-            wanted = apply_overrides(cfg.to_dict(), overrides)
+            # compared with the loaded config, whose keys added since the run was written
+            # hold their defaults
+            have = cfg.to_dict()
+            wanted = apply_overrides(have, overrides)
             conflicts = [
                 k
                 for k in all_keys()
-                if k not in RESUME_FREE_KEYS and _get(wanted, k) != _get(saved, k)
+                if k not in RESUME_FREE_KEYS and _get(wanted, k) != _get(have, k)
             ]
             if conflicts:
                 raise LegionError(
                     f"cannot resume {run_dir} with different settings: "
                     + ", ".join(
-                        f"{k} is {_get(saved, k)!r}, asked {_get(wanted, k)!r}" for k in conflicts
+                        f"{k} is {_get(have, k)!r}, asked {_get(wanted, k)!r}" for k in conflicts
                     )
                     + "; nothing was changed"
                 )
             cfg = TrainConfig.from_dict(wanted)
-        learner = Learner(cfg, run_dir, resume=True)
+        learner = make_learner(cfg, run_dir, resume=True)
     else:
         cfg = resolve_config(args.preset, overrides)
         if args.print_config:
             print(json.dumps(cfg.to_dict(), indent=2))
             return 0
-        out = Path(args.out or f"runs/{args.preset}-{cfg.agent}-seed{cfg.seed}")
-        learner = Learner(cfg, out)
+        mode = "-mt" if cfg.mode == "multitask" else ""
+        out = Path(args.out or f"runs/{args.preset}{mode}-{cfg.agent}-seed{cfg.seed}")
+        learner = make_learner(cfg, out)
     summary = learner.train()
     _print_summary(learner.run.path, summary)
     return 0

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from legion.agents.legion import LegionConfig
+from legion.agents.options import MethodConfig
 from legion.agents.sac import SACConfig
 from legion.errors import LegionError, closest
 from legion.replay import ReplayConfig
@@ -31,6 +32,8 @@ class TrainConfig:
     """Repetitions of the stream (0: the stream's default, 3 for few-shot, else 1)."""
     agent: str = "legion"
     """Continual-learning method (``legion train --help`` lists them)."""
+    mode: str = "lifelong"
+    """lifelong (one task after another) or multitask (every task of the stream at once)."""
     seed: int = 0
     """Seed of everything: layouts, networks, replay sampling, exploration."""
     obs_layout: str = "paper12"
@@ -62,6 +65,7 @@ class TrainConfig:
     sac: SACConfig = field(default_factory=SACConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     legion: LegionConfig = field(default_factory=LegionConfig)
+    method: MethodConfig = field(default_factory=MethodConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -72,8 +76,12 @@ class TrainConfig:
         sac = SACConfig(**data.pop("sac", {}))
         replay = ReplayConfig(**data.pop("replay", {}))
         legion = LegionConfig.from_dict(data.pop("legion", {}))
-        return cls(**data, sac=sac, replay=replay, legion=legion)
+        method = MethodConfig.from_dict(data.pop("method", {}))
+        return cls(**data, sac=sac, replay=replay, legion=legion, method=method)
 
+
+#: Training modes: tasks one after another, or all tasks at once.
+MODES = ("lifelong", "multitask")
 
 PAPER_SAC = SACConfig(hidden=300, layers=4, style="paper", batch_size=512)
 
@@ -256,6 +264,8 @@ def validate(cfg: TrainConfig) -> None:
     from legion.tasks.env import check_layout_mode, check_obs_layout
 
     check_obs_layout(cfg.obs_layout)
+    if cfg.mode not in MODES:
+        raise LegionError(f"config key mode must be one of {', '.join(MODES)}, got {cfg.mode!r}")
     check_layout_mode(cfg.layout_mode)
     positive = {
         "steps_per_task": cfg.steps_per_task,

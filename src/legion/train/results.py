@@ -35,14 +35,21 @@ def loop_curves(summary: dict[str, Any], task: str) -> list[tuple[np.ndarray, np
     return out
 
 
+def matrix_columns(summary: dict[str, Any]) -> list[str]:
+    """The success matrix's columns: the stream's tasks (lifelong: "after training on …") or
+    the single ``all-tasks`` column of a multi-task run."""
+    return list(summary.get("matrix_columns") or summary["stream"]["tasks"])
+
+
 def compute_metrics(summary: dict[str, Any]) -> dict[str, Any]:
     tasks = summary["tasks"]
     stream = summary["stream"]
     metrics: dict[str, Any] = {"loops": []}
-    square = len(stream["tasks"]) == len(tasks)
+    metrics["mode"] = summary.get("mode", "lifelong")
     for loop, m in enumerate(summary["matrices"]):
         arr = np.array(m, dtype=float)
         entry: dict[str, Any] = {"loop": loop + 1}
+        square = arr.shape == (len(tasks), len(tasks)) == (len(tasks), len(stream["tasks"]))
         if square and np.isfinite(arr).all():
             entry.update(lifelong_metrics(SuccessMatrix.from_array(arr, tasks=tasks)).to_dict())
         entry["final_average_success"] = float(np.nanmean(arr[:, -1])) if arr.size else None
@@ -75,7 +82,7 @@ def write_results(path: Path, summary: dict[str, Any]) -> dict[str, Any]:
     from legion.train.rundir import write_json
 
     tasks = summary["tasks"]
-    stream_tasks = summary["stream"]["tasks"]
+    stream_tasks = matrix_columns(summary)
     for loop, m in enumerate(summary["matrices"]):
         with open(path / _matrix_name(loop), "w", newline="") as f:
             w = csv.writer(f)
@@ -111,11 +118,19 @@ def write_results(path: Path, summary: dict[str, Any]) -> dict[str, Any]:
 def render_report(config: dict[str, Any], summary: dict[str, Any], metrics: dict) -> str:
     cfg = config["config"]
     tasks = summary["tasks"]
+    multitask = summary.get("mode") == "multitask"
+    if multitask:
+        order = f"- tasks, all at once (multi-task): {', '.join(summary['stream']['tasks'])}"
+    else:
+        order = (
+            f"- stream: {' → '.join(summary['stream']['tasks'])}"
+            f" × {summary['stream']['loops']} loop(s)"
+        )
     lines = [
-        f"# Run report: {cfg['agent']} on {summary['stream']['name']}",
+        f"# Run report: {cfg['agent']}{' (multi-task)' if multitask else ''} on "
+        f"{summary['stream']['name']}",
         "",
-        f"- stream: {' → '.join(summary['stream']['tasks'])}"
-        f" × {summary['stream']['loops']} loop(s), {cfg['steps_per_task']:,} steps per task",
+        f"{order}, {cfg['steps_per_task']:,} steps per task",
         f"- seed {cfg['seed']}, layouts `{cfg['layout_mode']}`, observation `{cfg['obs_layout']}`",
         f"- SAC {cfg['sac']['layers']}×{cfg['sac']['hidden']} ({cfg['sac']['style']}), "
         f"batch {cfg['sac']['batch_size']}, replay `{cfg['replay']['policy']}`",
@@ -128,10 +143,12 @@ def render_report(config: dict[str, Any], summary: dict[str, Any], metrics: dict
         lines += [
             f"## Success matrix{'' if len(summary['matrices']) == 1 else f', loop {loop + 1}'}",
             "",
-            "Row: evaluated task; column: after training on that task.",
+            "Row: evaluated task; column: after training on all tasks at once."
+            if multitask
+            else "Row: evaluated task; column: after training on that task.",
             "",
         ]
-        cols = summary["stream"]["tasks"]
+        cols = matrix_columns(summary)
         has_ff = "forgetting" in entry
         head = ["evaluation"] + list(cols) + (["forgetting", "forward transfer"] if has_ff else [])
         lines.append("| " + " | ".join(head) + " |")

@@ -245,7 +245,9 @@ class RunFolder:
         last = ""
         if evals:
             s = evals[-1]["success"]
-            last = f" | eval avg {np.mean(list(s.values())):.2f}, {visit.task} {s[visit.task]:.2f}"
+            last = f" | eval avg {np.mean(list(s.values())):.2f}"
+            if visit.task in s:
+                last += f", {visit.task} {s[visit.task]:.2f}"
         return f"{visit.task} (loop {visit.loop + 1}) | {rate:.0f} steps/s{last}"
 
     # ------------------------------------------------------------------ results
