@@ -434,3 +434,24 @@ def test_fewshot_improvement_table_matches_eq4(runs, tmp_path):
     own = compute_metrics(summary)["fewshot_improvement"]
     assert f"{100 * own['reach']['1->2']:.2f}" == rows[1][1]
     assert f"{100 * own['drawer-close']['1->2']:.2f}" == rows[2][1]
+
+
+@pytest.mark.parametrize("damage", ["refit-field", "latents-array"])
+def test_broken_knowledge_record_names_file_and_field(runs, tmp_path, damage):
+    run = tmp_path / "run"
+    shutil.copytree(runs["legion"], run, ignore=shutil.ignore_patterns("checkpoints"))
+    refits = sorted((run / "knowledge").glob("refit-*.json"))
+    if damage == "refit-field":
+        data = json.loads(refits[-1].read_text())
+        del data["loop"]
+        refits[-1].write_text(json.dumps(data))
+        expected = f"{refits[-1]}: missing field 'loop'"
+    else:
+        latents = run / "knowledge" / json.loads(refits[-1].read_text())["files"]["latents"]
+        with np.load(latents) as data:
+            arrays = {k: data[k] for k in data.files if k != "z"}
+        np.savez(latents, **arrays)
+        expected = f"{latents}: missing array 'z'"
+    with pytest.raises(LegionError) as err:
+        make_report([load_run(run)], ReportOptions(tsne_snapshots=1, progress=False))
+    assert expected in str(err.value)
