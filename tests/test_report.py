@@ -455,3 +455,49 @@ def test_broken_knowledge_record_names_file_and_field(runs, tmp_path, damage):
     with pytest.raises(LegionError) as err:
         make_report([load_run(run)], ReportOptions(tsne_snapshots=1, progress=False))
     assert expected in str(err.value)
+
+
+def test_multitask_summary_has_a_one_column_matrix_and_joins_the_comparison(runs, tmp_path):
+    lifelong = _summary(runs["finetune"])
+    multi = copy.deepcopy(lifelong)
+    multi["mode"] = "multitask"
+    multi["config"]["config"]["mode"] = "multitask"
+    multi["matrix_columns"] = ["all-tasks"]
+    multi["matrices"] = [[[0.5], [1.0]]]
+    path = tmp_path / "multitask.json"
+    path.write_text(json.dumps(multi))
+    report = make_report(
+        [load_run(path), load_run(runs["finetune"])], ReportOptions(tsne_snapshots=0)
+    )
+    markdown = render_markdown(report)
+    matrix = _md_table(markdown, "Success matrix")
+    assert matrix[0] == ["#", "task", "1"]  # no forgetting / forward transfer columns
+    assert [r[2] for r in matrix[1:]] == ["0.50", "1.00", "0.75"]
+    rows = _md_table(markdown, "Methods compared")
+    assert rows[1][0].startswith("finetune (mode=multitask")
+    assert rows[1][3:6] == ["0.75", "NA", "NA"]
+
+
+def test_grouping_counts_only_the_runs_own_method_settings(runs, tmp_path):
+    from legion.report import group_runs
+
+    base = _summary(runs["finetune"])
+
+    def variant(name: str, seed: int, agent: str, coef: float, threads: int = 1) -> Path:
+        s = copy.deepcopy(base)
+        cfg = s["config"]["config"]
+        cfg.update(agent=agent, seed=seed, threads=threads)
+        cfg.setdefault("method", {})["ewc"] = {"coef": coef}
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps(s))
+        return path
+
+    finetune = [variant("ft0", 0, "finetune", 1.0), variant("ft1", 1, "finetune", 9.0, 2)]
+    ewc = [variant("ewc-a", 0, "ewc", 1.0), variant("ewc-b", 0, "ewc", 9.0)]
+    groups = group_runs([load_run(p) for p in finetune + ewc])
+    # another method's hyperparameters and the thread count do not split fine-tuning seeds
+    assert [(g.label, g.seeds) for g in groups] == [
+        ("finetune", [0, 1]),
+        ("ewc (method.ewc.coef=1.0)", [0]),
+        ("ewc (method.ewc.coef=9.0)", [0]),
+    ]

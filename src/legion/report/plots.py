@@ -56,6 +56,8 @@ def _colours(n: int) -> list[tuple[float, float, float, float]]:
 def _visits(group: RunGroup) -> list[tuple[float, float, str]]:
     """``(start, end, task)`` in global steps for every task visit of the stream."""
     run = group.first
+    if run.mode == "multitask":  # every task at once: no task switches
+        return [(0, run.global_step, "all tasks")]
     n = len(run.stream_tasks)
     delta = run.steps_per_task
     return [(v * delta, (v + 1) * delta, run.stream_tasks[v % n]) for v in range(n * run.loops)]
@@ -175,7 +177,7 @@ def average_success_figure(group: RunGroup, published: PublishedCurve | None) ->
             label=f"{group.label}, seed {run.seed}",
         )
     n = len(run.stream_tasks)
-    for v in range(n * run.loops):
+    for v in range(n * run.loops if run.mode != "multitask" else 0):
         ax.text(
             v + 0.5,
             1.06,

@@ -28,6 +28,7 @@ __all__ = [
     "GENERAL_SECTIONS",
     "IGNORED_CONFIG_KEYS",
     "LABEL_PRIORITY",
+    "METHOD_SECTION",
     "RunGroup",
     "RunRecord",
     "group_runs",
@@ -44,6 +45,10 @@ IGNORED_CONFIG_KEYS = frozenset(
 #: Config sections every method uses; any other section belongs to the method it is named
 #: after and only counts for that method's runs.
 GENERAL_SECTIONS = frozenset({"sac", "replay"})
+
+#: The config section holding every method's hyperparameters (``method.<agent>.<key>``);
+#: only the run's own method's part counts.
+METHOD_SECTION = "method"
 
 #: Config keys named first when labels must tell groups of one method apart.
 LABEL_PRIORITY = (
@@ -91,6 +96,9 @@ class RunRecord:
         seed: the run's seed.
         config: the resolved training config (``config.json`` → ``config``).
         stream_tasks: the tasks of one loop, in stream order.
+        mode: ``lifelong`` (tasks one after another) or ``multitask`` (all at once).
+        matrix_columns: the columns of the success matrices: the stream's tasks ("after
+            training on …"), or one ``all-tasks`` column for a multi-task run.
         loops: how many times the stream was run.
         steps_per_task: Δ, env steps per task visit.
         tasks: the evaluated tasks (rows of the success matrices).
@@ -113,6 +121,8 @@ class RunRecord:
     seed: int
     config: dict[str, Any]
     stream_tasks: tuple[str, ...]
+    mode: str
+    matrix_columns: tuple[str, ...]
     loops: int
     steps_per_task: int
     tasks: tuple[str, ...]
@@ -131,7 +141,9 @@ class RunRecord:
 
     @property
     def stream_steps(self) -> int:
-        """Length of the whole stream in env steps (all loops)."""
+        """Length of the whole stream in env steps (all loops; a multi-task run: its steps)."""
+        if self.mode == "multitask":
+            return self.global_step
         return self.steps_per_task * len(self.stream_tasks) * self.loops
 
     @property
@@ -139,12 +151,17 @@ class RunRecord:
         """The config that decides what the run learns: without the seed and the keys of
         :data:`IGNORED_CONFIG_KEYS`, and without the settings sections of other methods
         (a fine-tuning run's config still carries the ``legion`` section's defaults)."""
-        return {
-            k: v
-            for k, v in self.config.items()
-            if k not in IGNORED_CONFIG_KEYS
-            and (not isinstance(v, dict) or k in GENERAL_SECTIONS or k == self.agent)
-        } | {"loops": self.loops}
+        own = self.agent.replace("-", "_")
+        out: dict[str, Any] = {}
+        for key, value in self.config.items():
+            if key in IGNORED_CONFIG_KEYS:
+                continue
+            if key == METHOD_SECTION and isinstance(value, dict):
+                if own in value:  # method.<agent>.*: only this method's hyperparameters
+                    out[key] = {own: value[own]}
+            elif not isinstance(value, dict) or key in GENERAL_SECTIONS or key in (own, self.agent):
+                out[key] = value
+        return out | {"loops": self.loops}
 
     @property
     def group_key(self) -> str:
@@ -172,6 +189,10 @@ def _summary_to_record(data: Any, source: str, path: Path, knowledge: Path | Non
     tasks = _get(data, "tasks", source, list)
     if not tasks or not all(isinstance(t, str) for t in tasks):
         raise LegionError(f"{source}: field 'tasks' must be a non-empty list of names")
+    mode = data.get("mode", "lifelong")
+    matrix_cols = data.get("matrix_columns") or stream_tasks
+    if not isinstance(matrix_cols, list) or not all(isinstance(c, str) for c in matrix_cols):
+        raise LegionError(f"{source}: field 'matrix_columns' must be a list of names")
     matrices = []
     for loop, m in enumerate(_get(data, "matrices", source, list)):
         where = f"matrices[{loop}]"
@@ -181,10 +202,10 @@ def _summary_to_record(data: Any, source: str, path: Path, knowledge: Path | Non
             )
         rows = []
         for i, row in enumerate(m):
-            if not isinstance(row, list) or len(row) != len(stream_tasks):
+            if not isinstance(row, list) or len(row) != len(matrix_cols):
                 raise LegionError(
-                    f"{source}: field '{where}[{i}]' must have one value per stream task "
-                    f"({len(stream_tasks)})"
+                    f"{source}: field '{where}[{i}]' must have one value per matrix column "
+                    f"({len(matrix_cols)})"
                 )
             rows.append([_number(v, source, f"{where}[{i}]") for v in row])
         matrices.append(np.array(rows, dtype=float))
@@ -233,6 +254,8 @@ def _summary_to_record(data: Any, source: str, path: Path, knowledge: Path | Non
         seed=seed,
         config=config,
         stream_tasks=tuple(stream_tasks),
+        mode=str(mode),
+        matrix_columns=tuple(matrix_cols),
         loops=loops,
         steps_per_task=steps_per_task,
         tasks=tuple(tasks),

@@ -79,7 +79,7 @@ def _aggregate(values: np.ndarray) -> SeedSummary:
 
 def is_square(run: RunRecord) -> bool:
     """Whether the run's matrices are Table 1 matrices: rows and columns the same tasks."""
-    return tuple(run.tasks) == tuple(run.stream_tasks)
+    return tuple(run.tasks) == tuple(run.stream_tasks) == tuple(run.matrix_columns)
 
 
 @dataclass(frozen=True)
@@ -126,7 +126,7 @@ def matrix_metrics(group: RunGroup, loop: int = 0) -> MatrixMetrics:
     return MatrixMetrics(
         loop=loop,
         tasks=first.tasks,
-        columns=first.stream_tasks,
+        columns=first.matrix_columns,
         n_seeds=len(runs),
         matrix=np.asarray(entries.mean, dtype=float),
         matrix_std=np.asarray(entries.std, dtype=float),
