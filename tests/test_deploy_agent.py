@@ -151,6 +151,36 @@ def test_loading_imports_nothing_of_the_training_loop(smoke_agent_run):
     assert "legion.train.checkpoint" in loaded  # what it does use
 
 
+@pytest.fixture(scope="module")
+def onehot_run(tmp_path_factory):
+    """A tiny run of SAC conditioned on a one-hot task id (about 4 s, in this process)."""
+    from legion.train.config import resolve_config
+    from legion.train.lifelong import Learner
+
+    out = tmp_path_factory.mktemp("onehot") / "run"
+    options = ["agent=onehot", "steps_per_task=200", "warmup_steps=100", "eval_every=200"]
+    options += ["eval_episodes=1", "checkpoint_every=200", "sac.hidden=32", "sac.batch_size=32"]
+    options += ["log_every=100", "threads=1", "progress=false", "tensorboard=false"]
+    Learner(resolve_config("smoke", options), out).train()
+    return out
+
+
+def test_a_task_id_agent_acts_with_the_id_of_the_task_the_instruction_names(
+    onehot_run, observations
+):
+    agent = load_frozen_agent(onehot_run)
+    assert agent.name == "onehot" and agent.knowledge_component() is None
+    x = torch.as_tensor(observations)
+    for i, instruction in enumerate([REACH, "drawer-close"]):
+        assert agent.condition(instruction).task == agent.run.tasks[i]
+        onehot = torch.nn.functional.one_hot(torch.full((len(x),), i), 2).float()
+        expected = agent.view.sac.act(x, onehot, deterministic=True).numpy()
+        assert np.allclose(run_actions(agent, observations, instruction), expected, atol=1e-6)
+    assert not np.allclose(agent.act(observations, REACH), agent.act(observations, DRAWER))
+    with pytest.raises(LegionError, match="'recall' needs the run's knowledge space"):
+        load_frozen_agent(onehot_run, z_mode="recall")
+
+
 # --------------------------------------------------------------------------- bad run folders
 
 

@@ -224,7 +224,7 @@ class FrozenAgent:
         if self.z_mode == "recall" and self.component_ids() is None:
             raise LegionError(
                 f"{self.run.path}: z mode 'recall' needs the run's knowledge space, and "
-                f"{self._no_knowledge_reason()}; use --z-mode mean or sample"
+                f"{self._no_knowledge_reason()}; use z mode 'mean' or 'sample'"
             )
         self.reset()
 
