@@ -8,10 +8,16 @@ file of the same format (TOML or YAML) without touching code::
     descriptions = ["Wipe the puck off the table.", "Clear the table.", "Sweep it away."]
 
 Names are accepted with or without Meta-World's ``-v3`` suffix.
+
+Names of the form ``PREFIX/NAME`` (a scene's subtasks, ``table/drawer-close``) belong to a
+*task namespace* (:data:`NAMESPACES`): another package provides them, imported on the first
+lookup of such a name, so every catalogue resolves them (streams, environments, evaluation,
+language vectors, deployment) while this module imports nothing of that package.
 """
 
 from __future__ import annotations
 
+import importlib
 import re
 import tomllib
 from dataclasses import dataclass, field
@@ -70,7 +76,10 @@ class Catalogue:
     paper: tuple[str, ...] = ()
 
     def __contains__(self, name: object) -> bool:
-        return isinstance(name, str) and canonical_name(name) in self.tasks
+        if not isinstance(name, str):
+            return False
+        key = canonical_name(name)
+        return key in self.tasks or (NAMESPACE_SEP in key and key in namespaced_tasks().tasks)
 
     def __iter__(self):
         return iter(self.tasks.values())
@@ -87,6 +96,8 @@ class Catalogue:
         key = canonical_name(name)
         if key in self.tasks:
             return self.tasks[key]
+        if NAMESPACE_SEP in key:
+            return namespaced_task(key, name)
         hint = closest(key, self.tasks)
         msg = f"unknown task {name!r}"
         if hint:
@@ -111,6 +122,70 @@ class Catalogue:
             else:
                 tasks[name] = spec
         return Catalogue(tasks=tasks, paper=self.paper or other.paper)
+
+
+# --------------------------------------------------------------------------- namespaces
+
+#: Separates a namespace (a scene) from the task in a namespaced task name.
+NAMESPACE_SEP = "/"
+
+
+@dataclass(frozen=True)
+class TaskNamespace:
+    """A provider of namespaced tasks: ``provider`` is ``package.module:function``, the
+    function returns a :class:`Catalogue` of ``PREFIX/NAME`` tasks; ``listing`` tells people
+    how to list them (for error messages)."""
+
+    provider: str
+    listing: str
+
+
+#: The task namespaces every catalogue resolves; :func:`register_namespace` adds one.
+NAMESPACES: list[TaskNamespace] = [
+    TaskNamespace(
+        "legion.compose.catalogue:scene_catalogue",
+        "`legion compose --list-scenes` lists the scenes' subtasks",
+    )
+]
+
+
+def register_namespace(provider: str, listing: str) -> None:
+    """Add a provider of namespaced tasks (``package.module:function``, see
+    :class:`TaskNamespace`); it is imported on the next lookup of a namespaced name."""
+    if ":" not in provider:
+        raise LegionError(
+            f"namespace provider {provider!r} must look like 'package.module:function'"
+        )
+    NAMESPACES.append(TaskNamespace(provider, listing))
+    namespaced_tasks.cache_clear()
+
+
+@cache
+def namespaced_tasks() -> Catalogue:
+    """Every namespaced task of every registered provider (imported on first use)."""
+    out = Catalogue()
+    for ns in NAMESPACES:
+        module, _, attr = ns.provider.partition(":")
+        try:
+            provide = getattr(importlib.import_module(module), attr)
+        except (ImportError, AttributeError) as err:
+            raise LegionError(f"cannot load the tasks of {ns.provider!r}: {err}") from None
+        out = out.merged(provide())
+    return out
+
+
+def namespaced_task(key: str, name: str | None = None) -> TaskSpec:
+    """The namespaced task ``key`` (canonical); an unknown one raises an error listing the
+    closest namespaced names."""
+    tasks = namespaced_tasks().tasks
+    if key in tasks:
+        return tasks[key]
+    hint = closest(key, tasks)
+    msg = f"unknown task {name or key!r}"
+    if hint:
+        msg += f"; closest: {', '.join(hint)}"
+    listing = "; ".join(ns.listing for ns in NAMESPACES)
+    raise LegionError(msg + (f" ({listing})" if listing else ""))
 
 
 # --------------------------------------------------------------------------- file parsing
