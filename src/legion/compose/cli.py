@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -50,6 +51,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--no-timeline", action="store_true", help="do not plot the timeline")
     p.add_argument("--max-steps", type=int, default=150, help="step limit of one subtask")
+    p.add_argument(
+        "--orders",
+        type=int,
+        default=1,
+        metavar="N",
+        help="run the command N times, repetition i with seed SEED+i (its layout and, with "
+        "--order random, its order); writes per-subtask and whole-command success",
+    )
+    p.add_argument(
+        "--with-expert",
+        action="store_true",
+        help="also run the scripted experts on the same seeds and orders (the upper bound) "
+        "and put them beside the policy in the summary",
+    )
     p.add_argument("--list", action="store_true", help="list the plans")
     p.add_argument("--list-scenes", action="store_true", help="list scenes and their subtasks")
     p.add_argument(
@@ -116,6 +131,10 @@ def cmd_compose(args: argparse.Namespace) -> int:
         else:
             _print_plan(planned)
         return 0
+    if args.orders < 1:
+        raise LegionError(f"--orders must be at least 1, got {args.orders}")
+    if args.orders > 1 or args.with_expert:
+        return _execute_orders(args, plan, order)
     return _execute(args, plan, steps, planned)
 
 
@@ -136,23 +155,47 @@ def _print_plan(planned: dict) -> None:
         print(f"{s['index'] + 1:>2}. {s['task']:<{width}}{s['instruction']}")
 
 
-def _execute(args: argparse.Namespace, plan, steps, planned: dict) -> int:
+def _out_dir(args: argparse.Namespace, plan) -> Path:
+    """``--out``, else ``RUN_DIR/compose/STAMP-PLAN`` for a run folder, else
+    ``runs/compose/STAMP-PLAN``."""
     import time
-    from pathlib import Path
 
-    from legion.compose.executor import Executor, write_record
-    from legion.compose.policies import load_policy
-    from legion.compose.render import RenderUnavailable, VideoRecorder, plot_timeline
+    if args.out:
+        return Path(args.out)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    policy_dir = Path(args.policy)
+    base = policy_dir / "compose" if policy_dir.is_dir() else Path("runs") / "compose"
+    return base / f"{stamp}-{plan.name}"
+
+
+def _embeddings(policy, pairs: list[tuple[str, str]], encoder: str) -> list | None:
+    """The instructions' embeddings for a policy that reads them, else None."""
+    if not getattr(policy, "uses_language", False):
+        return None
+    from legion.language.embeddings import embed
+
+    return list(embed([i for _, i in pairs], encoder))
+
+
+def _timeline(args: argparse.Namespace, record, out: Path) -> None:
+    from legion.compose.render import plot_timeline
     from legion.errors import LegionError
 
+    if args.no_timeline:
+        return
+    try:
+        record.files["timeline"] = str(plot_timeline(record, out / "timeline.png"))
+    except LegionError as err:
+        _note(args, f"legion: timeline skipped: {err}")
+
+
+def _execute(args: argparse.Namespace, plan, steps, planned: dict) -> int:
+    from legion.compose.executor import Executor, write_record
+    from legion.compose.policies import load_policy
+    from legion.compose.render import RenderUnavailable, VideoRecorder
+
     policy = load_policy(args.policy, mode=args.mode)
-    if args.out:
-        out = Path(args.out)
-    else:
-        stamp = time.strftime("%Y%m%d-%H%M%S")
-        policy_dir = Path(args.policy)
-        base = policy_dir / "compose" if policy_dir.is_dir() else Path("runs") / "compose"
-        out = base / f"{stamp}-{plan.name}"
+    out = _out_dir(args, plan)
     recorder = None
     if args.video:
         video = Path(args.video)
@@ -162,11 +205,7 @@ def _execute(args: argparse.Namespace, plan, steps, planned: dict) -> int:
         plan.scene, tasks, policy, seed=args.seed, max_steps=args.max_steps, recorder=recorder
     )
     pairs = [(s.task, plan.instruction(s)) for s in steps]
-    embeddings = None
-    if getattr(policy, "uses_language", False):
-        from legion.language.embeddings import embed
-
-        embeddings = list(embed([i for _, i in pairs], args.encoder))
+    embeddings = _embeddings(policy, pairs, args.encoder)
     if recorder is not None:
         try:
             recorder.open(executor.session.model)
@@ -178,17 +217,83 @@ def _execute(args: argparse.Namespace, plan, steps, planned: dict) -> int:
         path = recorder.close()
         if path is not None:
             record.files["video"] = str(path)
-    if not args.no_timeline:
-        try:
-            record.files["timeline"] = str(plot_timeline(record, out / "timeline.png"))
-        except LegionError as err:
-            _note(args, f"legion: timeline skipped: {err}")
+    _timeline(args, record, out)
     write_record(record, out)
     if args.format == "json":
         print(json.dumps(record.to_dict(), indent=2))
     else:
         _print_record(record, planned)
     return 0 if record.success else 1
+
+
+def _execute_orders(args: argparse.Namespace, plan, order: str | list[str]) -> int:
+    """The command ``--orders`` times (repetition i with seed ``--seed + i``), by the policy
+    and, with ``--with-expert``, by the scripted experts on the same seeds and orders; the
+    per-order records and the summary go to the run folder."""
+    from legion.compose.measure import markdown_table, write_summaries
+    from legion.compose.policies import ExpertPolicy, load_policy
+    from legion.errors import LegionError
+
+    if args.video:
+        raise LegionError("--video records one command; leave out --orders and --with-expert")
+    seeds = [args.seed + i for i in range(args.orders)]
+    runs = [plan.ordered(order, seed=seed) for seed in seeds]
+    out = _out_dir(args, plan)
+    policies = [("orders", load_policy(args.policy, mode=args.mode))]
+    if args.with_expert and args.policy != "expert":
+        policies.append(("expert-orders", ExpertPolicy()))
+    summaries = [
+        _measure(args, plan, policy, seeds, runs, out / folder) for folder, policy in policies
+    ]
+    files = write_summaries(summaries, out)
+    if args.format == "json":
+        print(json.dumps({"policies": [s.to_dict() for s in summaries]}, indent=2))
+    else:
+        print()
+        print(markdown_table(summaries), end="")
+        for name, path in files.items():
+            print(f"summary ({name}): {path}")
+    return 0 if summaries[0].command_successes == summaries[0].commands else 1
+
+
+def _measure(args: argparse.Namespace, plan, policy, seeds: list[int], runs: list, out: Path):
+    """One policy over every repetition: ``out/NN/record.json`` each, and their summary."""
+    from legion.compose.executor import Executor, write_record
+    from legion.compose.measure import summarise
+
+    executor = Executor(plan.scene, [s.task for s in plan.steps], policy, max_steps=args.max_steps)
+    pairs = [(s.task, plan.instruction(s)) for s in plan.steps]
+    vectors = _embeddings(policy, pairs, args.encoder)
+    by_id = None if vectors is None else dict(zip([s.id for s in plan.steps], vectors))
+    records, files = [], []
+    for i, (seed, steps) in enumerate(zip(seeds, runs), 1):
+        executor.seed = seed
+        embeddings = None if by_id is None else [by_id[s.id] for s in steps]
+        record = executor.run(
+            [(s.task, plan.instruction(s)) for s in steps],
+            command=args.command,
+            plan=plan.name,
+            embeddings=embeddings,
+        )
+        folder = out / f"{i:02d}"
+        _timeline(args, record, folder)
+        files.append(write_record(record, folder))
+        records.append(record)
+        _note(args, _order_line(i, record, [s.id for s in steps]))
+    return summarise(
+        records, [[s.id for s in steps] for steps in runs], [s.id for s in plan.steps], files
+    )
+
+
+def _order_line(i: int, record, ids: list[str]) -> str:
+    """One line per repetition: its seed, order and outcome."""
+    done = sum(s.success for s in record.subtasks)
+    verdict = "SUCCESS" if record.success else "FAILURE"
+    return (
+        f"{i:>2}. {record.policy}, seed {record.seed}: {' -> '.join(ids)}: {verdict}, "
+        f"{done}/{len(record.subtasks)} subtasks, end state "
+        f"{'ok' if record.end_state_ok else 'failed'}"
+    )
 
 
 def _print_record(record, planned: dict) -> None:

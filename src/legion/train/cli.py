@@ -51,7 +51,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         formatter_class=_HelpFormatter,
     )
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides")
-    p.add_argument("--preset", default="quick", help="paper, quick (default) or smoke")
+    p.add_argument(
+        "--preset", default="quick", help="paper, quick (default), table-stream or smoke"
+    )
     p.add_argument("--agent", help="continual-learning method (see --list-agents)")
     p.add_argument(
         "--mode",
@@ -134,7 +136,17 @@ def cmd_train(args: argparse.Namespace) -> int:
         learner = make_learner(cfg, out)
     summary = learner.train()
     _print_summary(learner.run.path, summary)
+    if not args.resume:
+        _print_next(args.preset, learner.run.path)
     return 0
+
+
+def _print_next(preset: str, run: Path) -> None:
+    """The preset's follow-up command (e.g. ``legion compose`` for ``table-stream``)."""
+    from legion.train.config import PRESET_NEXT
+
+    if preset in PRESET_NEXT:
+        print("next: " + PRESET_NEXT[preset].format(run=run))
 
 
 def _get(d: dict, dotted: str):

@@ -83,6 +83,19 @@ class TrainConfig:
 #: Training modes: tasks one after another, or all tasks at once.
 MODES = ("lifelong", "multitask")
 
+#: The ``table-stream`` preset's stream: the seven subtasks of "clean the table", each in
+#: the composite ``table`` scene, in the paper's easy-to-hard order (drawer-open, not one of
+#: the paper's ten, just before drawer-close, as the command does them).
+TABLE_STREAM = (
+    "table/push",
+    "table/faucet-open",
+    "table/drawer-open",
+    "table/drawer-close",
+    "table/button-press-topdown",
+    "table/peg-unplug-side",
+    "table/window-close",
+)
+
 PAPER_SAC = SACConfig(hidden=300, layers=4, style="paper", batch_size=512)
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -105,6 +118,26 @@ PRESETS: dict[str, dict[str, Any]] = {
         "eval_every": 5_000,
         "eval_episodes": 10,
         "checkpoint_every": 20_000,
+        "sac": {"hidden": 256, "layers": 2, "style": "relu", "batch_size": 128},
+        "legion": {
+            "embed_reduction": "mean",
+            "encoder_hidden": 256,
+            "encoder_layers": 2,
+            "decoder_hidden": 256,
+            "decoder_layers": 2,
+            "upstream_every": 10,
+            "first_fit_step": 5_000,
+            "refit_every": 10_000,
+        },
+    },
+    "table-stream": {
+        "stream": ",".join(TABLE_STREAM),
+        "steps_per_task": 200_000,
+        "layout_mode": "fixed",
+        "warmup_steps": 1500,
+        "eval_every": 10_000,
+        "eval_episodes": 10,
+        "checkpoint_every": 50_000,
         "sac": {"hidden": 256, "layers": 2, "style": "relu", "batch_size": 128},
         "legion": {
             "embed_reduction": "mean",
@@ -142,7 +175,14 @@ PRESETS: dict[str, dict[str, Any]] = {
 PRESET_HELP = {
     "paper": "the paper: 10 tasks x 1M steps, the authors' networks and settings (GPU-sized)",
     "quick": "three tasks that SAC learns on a 2-core CPU; shows learning and forgetting",
+    "table-stream": "the 7 subtasks of 'clean the table', each in the table scene, x 200k steps, "
+    "quick's networks (overnight on a 2-core CPU); then `legion compose 'clean the table'`",
     "smoke": "two tasks, a few thousand steps, tiny networks: for tests",
+}
+#: What to run after a preset's training, printed at its end (``{run}``: the run folder).
+PRESET_NEXT = {
+    "table-stream": "legion compose 'clean the table' --policy {run} --order random --orders 10 "
+    "--with-expert",
 }
 
 
