@@ -11,6 +11,8 @@
 - :mod:`~legion.compose.executor`: one shared simulation through a whole command, with
   per-subtask records and end-state checks; :mod:`~legion.compose.policies` defines what
   a policy must implement;
+- :mod:`~legion.compose.measure`: a command over several orders, per-subtask and
+  whole-command success (``legion compose --orders N``);
 - :mod:`~legion.compose.render`: video and timeline of a command.
 
 See ``docs/compose.md``. Names are imported on first use, so that ``legion --help`` stays

@@ -11,6 +11,11 @@ the shipped cache)::
     cat = catalogue_with_scenes()
     env = TaskEnv("table/drawer-close", catalogue=cat, seed=0)
     stream = parse_stream("table/push,table/drawer-close", catalogue=cat)
+
+Every catalogue also resolves these names without ``catalogue=``: :func:`scene_catalogue`
+is the provider of the ``SCENE/TASK`` namespace of :mod:`legion.tasks.catalogue`
+(:data:`~legion.tasks.catalogue.NAMESPACES`). :func:`catalogue_with_scenes` is the one to
+iterate (list) them from.
 """
 
 from __future__ import annotations
