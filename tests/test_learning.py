@@ -43,10 +43,22 @@ def test_sac_learns_reach(tmp_path):
 
 @pytest.mark.slow
 def test_finetuning_forgets_and_learns_each_task(tmp_path):
-    """Plain fine-tuning learns each task of a short stream and forgets the first."""
+    """Plain fine-tuning learns each task of the `quick` stream and forgets the first.
+
+    Measured (docs/results.md): seed 0, one thread, the `quick` preset (reach, drawer-close,
+    handle-press, 40k steps each) learns every task (diagonal 1.0, 1.0, 1.0) and reach falls
+    to 0 as soon as drawer-close is trained; about 35 min on one core of the 2-core CPU.
+    """
     cfg = resolve_config(
         "quick",
-        ["agent=finetune", "progress=false", "tensorboard=false", "checkpoint_every=0"],
+        [
+            "agent=finetune",
+            "seed=0",
+            "threads=1",
+            "progress=false",
+            "tensorboard=false",
+            "checkpoint_every=0",
+        ],
     )
     summary = Learner(cfg, tmp_path / "quick").train()
     m = summary["matrices"][0]
