@@ -399,12 +399,18 @@ def test_bad_config_is_refused_with_a_clear_message(overrides, message):
         resolve_config("smoke", overrides)
 
 
-def test_z_dim_override_resizes_the_networks():
-    torch.manual_seed(0)
+def test_z_dim_of_the_run_config_sizes_the_networks():
+    from legion.agents.policy import build_policy
+
+    cfg = resolve_config("smoke", ["legion.z_dim=6"])
+    method, sac = build_policy(cfg, 2, "cpu")
+    assert method.cfg.z_dim == 6 and sac.context_dim == 6
+
+
+def test_a_sac_sized_for_another_context_is_refused():
     cfg = LegionConfig(**SMALL, z_dim=6)
-    method = Legion()  # as the learner builds it: sized before it sees the run's config
-    ctx = method.context_dim(12, 2)
-    sac = SAC(12, 4, ctx, 2, SACConfig(hidden=32))
+    method = Legion(cfg)
+    sac = SAC(12, 4, 10, 2, SACConfig(hidden=32))
     learner = SimpleNamespace(
         cfg=SimpleNamespace(legion=cfg, obs_layout="paper12"),
         sac=sac,
@@ -412,11 +418,9 @@ def test_z_dim_override_resizes_the_networks():
         catalogue=load_catalogue(),
         device=torch.device("cpu"),
     )
-    method.setup(learner)
-    assert learner.sac.context_dim == 6 and method.model.mu_head.out_features == 6
-    b = make_batch()
-    a = method.act(b.obs, b.task.long(), deterministic=False)
-    assert a.shape == (24, 4) and bool(torch.isfinite(a).all())
+    method.context_dim(12, 2)
+    with pytest.raises(LegionError, match="context of 10.*z_dim is 6"):
+        method.setup(learner)
 
 
 def test_language_table_is_the_centred_task_vectors():

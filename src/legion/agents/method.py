@@ -4,6 +4,7 @@ The learner (:mod:`legion.train.lifelong`) owns the environment, the replay buff
 update and the bookkeeping; a method changes only what it must through these hooks:
 
 ==========================  ==================================================================
+``configure(train_cfg)``    the run's configuration, before anything is built
 ``context_dim``             size of the context vector the networks are conditioned on
 ``on_task_start(visit)``    a task begins (e.g. refit a knowledge space, snapshot weights)
 ``on_task_end(visit)``      a task ends (e.g. estimate a Fisher matrix, prune)
@@ -34,6 +35,7 @@ import torch
 if TYPE_CHECKING:
     from legion.replay import ReplayConfig, TorchBatch
     from legion.tasks.streams import Stream
+    from legion.train.config import TrainConfig
     from legion.train.lifelong import Learner
 
 
@@ -61,6 +63,10 @@ class Method:
         if options:
             raise TypeError(f"{self.name} takes no options, got {sorted(options)}")
         self.learner: Learner | None = None
+
+    def configure(self, train_cfg: TrainConfig) -> None:
+        """Called first, with the run's configuration (e.g. to read its own config section
+        before :meth:`context_dim` sizes the networks)."""
 
     def context_dim(self, obs_dim: int, n_tasks: int) -> int:
         return 0

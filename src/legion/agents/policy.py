@@ -25,6 +25,7 @@ def build_policy(cfg: TrainConfig, n_tasks: int, device: str | torch.device) -> 
 
     obs_dim = OBS_LAYOUTS[cfg.obs_layout]
     method = make_method(cfg.agent, **cfg.method.options_for(cfg.agent))
+    method.configure(cfg)
     ctx_dim = method.context_dim(obs_dim, n_tasks)
     sac = SAC(
         obs_dim,

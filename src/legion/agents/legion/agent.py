@@ -31,9 +31,11 @@ from legion.agents.legion.config import Z_MODES, LegionConfig
 from legion.agents.legion.model import UpstreamModel, gaussian_log_scores
 from legion.agents.legion.record import KnowledgeRecord, summarize_refit, trim_csv
 from legion.agents.method import Method, TaskVisit, register
+from legion.errors import LegionError
 
 if TYPE_CHECKING:
     from legion.replay import TorchBatch
+    from legion.train.config import TrainConfig
     from legion.train.lifelong import Learner
 
 #: Columns of ``upstream.csv`` (averages over the upstream updates since the previous row).
@@ -72,33 +74,25 @@ class Legion(Method):
 
     # ------------------------------------------------------------------ construction
 
+    def configure(self, train_cfg: TrainConfig) -> None:
+        """The run's ``legion`` section, unless a config was given to the constructor."""
+        if self._given is None:
+            self.cfg = getattr(train_cfg, "legion", None) or LegionConfig()
+
     def context_dim(self, obs_dim: int, n_tasks: int) -> int:
         self.obs_dim, self.n_tasks = obs_dim, n_tasks
-        self._sized = self.cfg.z_dim
         return self.cfg.z_dim
 
     def setup(self, learner: Learner) -> None:
-        from legion.agents.sac import SAC
         from legion.knowledge import DPMM
 
         super().setup(learner)
-        if self._given is None:
-            self.cfg = getattr(learner.cfg, "legion", None) or LegionConfig()
         cfg = self.cfg
         sac = learner.sac
-        if cfg.z_dim != self._sized:
-            # the networks were sized before the method saw the run's config
-            extra = {}
-            if hasattr(sac, "obs_shift"):
-                extra["obs_normalizer"] = (sac.obs_shift.cpu(), sac.obs_scale.cpu())
-            learner.sac = sac = SAC(
-                sac.obs_dim,
-                sac.action_dim,
-                cfg.z_dim,
-                self.n_tasks,
-                sac.cfg,
-                learner.device,
-                **extra,
+        if sac.context_dim != cfg.z_dim:
+            raise LegionError(
+                f"the SAC was built for a context of {sac.context_dim}, but legion.z_dim is "
+                f"{cfg.z_dim}: build the method and its SAC with legion.agents.policy.build_policy"
             )
         self.device = learner.device
         self.tasks = list(learner.tasks)
