@@ -283,7 +283,7 @@ def test_seeds_of_one_setting_are_aggregated(runs, tmp_path):
 
 
 def test_committed_summary_and_run_folder_in_one_report(runs, tmp_path):
-    committed = ROOT / "results" / "quick" / "finetune-seed0.json"
+    committed = ROOT / "results" / "quick-button-press" / "finetune-seed0.json"
     paths = build_report(
         [committed, runs["finetune"]], tmp_path, ReportOptions(tsne_snapshots=0, progress=False)
     )
