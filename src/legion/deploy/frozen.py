@@ -290,6 +290,7 @@ class FrozenAgent:
         self._gen.manual_seed(self.seed)
         self._counts = Counter()
         self.last_component = None
+        self.last_components: list[int] | None = None
 
     def prepare(self, instruction: str) -> None:
         """Embed (or resolve) the instruction and run one forward pass, outside the control
@@ -383,6 +384,7 @@ class FrozenAgent:
             picked = [int(ids[i]) for i in k.cpu().tolist()]
             self._counts.update(picked)
             self.last_component = picked[-1]
+            self.last_components = picked
         return sac.act(obs, z, self.deterministic)
 
 

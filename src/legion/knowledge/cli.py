@@ -57,6 +57,25 @@ def register(subparsers: Any) -> None:
     show.add_argument("run_dir", metavar="RUN_DIR", help="a run folder")
     show.add_argument("--format", choices=("text", "json"), default="text", help="output format")
     show.set_defaults(func=run_show)
+    probe = sub.add_parser(
+        "probe",
+        help="run every task of a run with every task's instruction (which skill each z drives)",
+        description="Cross-conditioning probe of a trained run (its latest checkpoint, frozen): "
+        "every task's environment is run with the latent inferred from every task's "
+        "instruction. Rows: environment; columns: instruction; each entry: success and the "
+        "knowledge component the latents fell in (kN). The diagonal is the ordinary "
+        "evaluation; off-diagonal successes show a skill reached through another task's z.",
+    )
+    probe.add_argument("run_dir", metavar="RUN_DIR", help="a run folder with a checkpoint")
+    probe.add_argument("--episodes", type=int, default=1, help="episodes per entry (default 1)")
+    probe.add_argument(
+        "--z-mode", choices=("sample", "mean", "recall"), default="mean", help="default mean"
+    )
+    probe.add_argument(
+        "--layout-mode", choices=("fixed", "random"), help="layouts (default: the run's)"
+    )
+    probe.add_argument("--format", choices=("text", "json"), default="text", help="output format")
+    probe.set_defaults(func=run_probe)
 
 
 def _print_help(parser: argparse.ArgumentParser) -> int:
@@ -213,4 +232,24 @@ def run_show(args: argparse.Namespace) -> int:
             f"after loop {entry['loop'] + 1} (step {entry['step']:,}): "
             f"K = {entry['n_components']}\n"
         )
+    return 0
+
+
+def run_probe(args: argparse.Namespace) -> int:
+    from legion.agents.legion.probe import cross_conditioning
+    from legion.errors import LegionError
+
+    if args.episodes < 1:
+        raise LegionError(f"--episodes must be >= 1, got {args.episodes}")
+    result = cross_conditioning(
+        args.run_dir, episodes=args.episodes, z_mode=args.z_mode, layout_mode=args.layout_mode
+    )
+    if args.format == "json":
+        print(json.dumps(result.to_json(), indent=2))
+    else:
+        print(
+            f"{args.run_dir}: checkpoint at step {result.step:,}, z mode {result.z_mode}, "
+            f"{result.episodes} episode(s) per entry"
+        )
+        print(result.table())
     return 0
