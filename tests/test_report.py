@@ -501,3 +501,30 @@ def test_grouping_counts_only_the_runs_own_method_settings(runs, tmp_path):
         ("ewc (method.ewc.coef=1.0)", [0]),
         ("ewc (method.ewc.coef=9.0)", [0]),
     ]
+
+
+def test_continual_world_columns_and_runs_recorded_before_a_config_key_existed(tmp_path):
+    """Committed `quick` summaries: seed 0 was written before the config had a `mode` key,
+    seed 1 records its default; they are one group, and the Continual World columns are
+    legion.metrics' end-of-window numbers of each seed."""
+    from legion.metrics import cw_forgetting, cw_performance
+
+    paths = [ROOT / "results" / "quick" / f"finetune-seed{s}.json" for s in (0, 1)]
+    raw = [json.loads(p.read_text()) for p in paths]
+    assert "mode" not in raw[0]["config"]["config"] and "mode" in raw[1]["config"]["config"]
+    other = ROOT / "results" / "quick-button-press" / "finetune-seed0.json"
+    markdown = render_markdown(
+        make_report([load_run(p) for p in [*paths, other]], ReportOptions(progress=False))
+    )
+    rows = _md_table(markdown, "Methods compared")
+    (row,) = [r for r in rows[1:] if "handle-press" in r[1]]
+    assert row[2] == "0, 1"
+    perf, forgot = [], []
+    for p in paths:
+        run = load_run(p)
+        perf.append(cw_performance(run.eval_success, 5))
+        forgot.append(cw_forgetting(run.eval_steps, run.eval_success, run.steps_per_task, 5).mean())
+    header = rows[0]
+    for column, values in [("performance (CW)", perf), ("forgetting (CW)", forgot)]:
+        s = aggregate_seeds(np.array(values))
+        assert row[header.index(column)] == f"{float(s.mean):.2f} ± {float(s.std):.2f}"

@@ -170,11 +170,23 @@ class RunRecord:
         return json.dumps(body, sort_keys=True, default=str)
 
 
+def _with_defaults(config: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
+    """``config`` with the keys it lacks taken from ``defaults`` (nested sections too), so a
+    run written before a config key existed groups with runs that record its default."""
+    out = dict(defaults) | config
+    for key, value in defaults.items():
+        if isinstance(value, dict) and isinstance(config.get(key), dict):
+            out[key] = _with_defaults(config[key], value)
+    return out
+
+
 def _summary_to_record(data: Any, source: str, path: Path, knowledge: Path | None) -> RunRecord:
     """Validate a run summary (the content of ``summary.json``) and build its record."""
+    from legion.train.config import TrainConfig
+
     if not isinstance(data, dict):
         raise LegionError(f"{source}: a run summary must be a JSON object")
-    config = _get(data, "config.config", source, dict)
+    config = _with_defaults(_get(data, "config.config", source, dict), TrainConfig().to_dict())
     agent = _get(data, "config.config.agent", source, str)
     seed = _get(data, "config.config.seed", source, int)
     stream_tasks = _get(data, "stream.tasks", source, list)

@@ -13,10 +13,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from legion.errors import LegionError
 from legion.metrics import (
     SeedSummary,
     aggregate_seeds,
     average_success,
+    cw_forgetting,
+    cw_performance,
     fewshot_improvement,
     forgetting,
     forward_transfer,
@@ -213,11 +216,33 @@ class _RunNumbers:
     forward: float
     wall: float
     speed: float
+    cw_performance: float
+    cw_forgetting: float
+
+
+#: Evaluations Continual World averages at the end of a window (``legion.metrics``' default).
+CW_WINDOW = 5
+
+
+def _continual_world(run: RunRecord) -> tuple[float, float]:
+    """Continual World's performance and mean forgetting (end-of-window averages of the last
+    :data:`CW_WINDOW` evaluations) of a one-loop lifelong run; NaN where they don't apply
+    (multi-task or repeated streams, too few evaluations per task)."""
+    if run.mode != "lifelong" or run.loops != 1 or run.tasks != run.stream_tasks:
+        return math.nan, math.nan
+    steps, success = run.eval_steps, run.eval_success
+    try:
+        performance = float(cw_performance(success, CW_WINDOW))
+        forgot = cw_forgetting(steps, success, run.steps_per_task, CW_WINDOW)
+    except LegionError:
+        return math.nan, math.nan
+    return performance, float(np.mean(forgot))
 
 
 def _run_numbers(run: RunRecord, loop: int = 0) -> _RunNumbers:
     matrix = run.matrices[loop]
     square = is_square(run) and np.isfinite(matrix).all()
+    performance, cw_forgot = _continual_world(run)
     return _RunNumbers(
         final_average=float(np.asarray(average_success(matrix))[-1])
         if square
@@ -226,6 +251,8 @@ def _run_numbers(run: RunRecord, loop: int = 0) -> _RunNumbers:
         forward=float(mean_forward_transfer(matrix)) if square else math.nan,
         wall=run.train_seconds + run.eval_seconds,
         speed=run.global_step / run.train_seconds if run.train_seconds > 0 else math.nan,
+        cw_performance=performance,
+        cw_forgetting=cw_forgot,
     )
 
 
@@ -241,6 +268,8 @@ def comparison_table(groups: Sequence[RunGroup]) -> Table:
         "forward transfer",
         "wall time (s)",
         "env steps/s",
+        "performance (CW)",
+        "forgetting (CW)",
     ]
     rows = []
     for group in groups:
@@ -260,12 +289,17 @@ def comparison_table(groups: Sequence[RunGroup]) -> Table:
                 fmt_summary(column("forward")),
                 fmt_summary(column("wall"), digits=0),
                 fmt_summary(column("speed"), digits=0),
+                fmt_summary(column("cw_performance")),
+                fmt_summary(column("cw_forgetting")),
             ]
         )
     note = (
         "From the first loop's success matrix of every seed: average success after the last "
         "task (eq. (1)), forgetting (eq. (2)) and forward transfer (Table 1's definition); "
-        "wall time = training + evaluation; env steps/s = env steps / training time. "
+        "wall time = training + evaluation; env steps/s = env steps / training time; "
+        f"performance and forgetting (CW): Continual World's versions, averaging the last "
+        f"{CW_WINDOW} evaluations of the stream and of each task's own window (less noisy than "
+        "single end-of-task evaluations; NA for multi-task or repeated streams). "
         "Mean ± sample standard deviation over seeds."
     )
     return Table(title="Methods compared", header=header, rows=rows, note=note)
