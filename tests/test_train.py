@@ -1,6 +1,7 @@
 """The lifelong loop on real Meta-World: run folders, success matrix, resume, bad input."""
 
 import json
+import shutil
 import signal
 from pathlib import Path
 
@@ -230,6 +231,17 @@ def test_resume_errors(tmp_path, reference_run):
     p = cli("train", "--resume", str(reference_run), "seed=5", check=False)
     assert p.returncode == 2 and "cannot resume" in p.stderr and "seed is 0, asked 5" in p.stderr
     assert (reference_run / "config.json").read_text() == before
+    # a run folder of another format is refused before anything is touched
+    other = tmp_path / "other-format"
+    shutil.copytree(reference_run, other)
+    data = json.loads((other / "config.json").read_text())
+    data["format"] = "legion.run/0"
+    (other / "config.json").write_text(json.dumps(data))
+    files = {f: f.stat().st_mtime_ns for f in other.rglob("*") if f.is_file()}
+    p = cli("train", "--resume", str(other), check=False)
+    assert p.returncode == 2 and "incompatible run folder" in p.stderr, p.stderr
+    assert "'legion.run/0'" in p.stderr and "'legion.run/1'" in p.stderr
+    assert {f: f.stat().st_mtime_ns for f in other.rglob("*") if f.is_file()} == files
 
 
 def test_corrupt_checkpoint_is_refused_and_left_alone(tmp_path, reference_run):

@@ -30,7 +30,6 @@ methods without context     the instruction is not used (``finetune``, ``sac``, 
 
 from __future__ import annotations
 
-import json
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,42 +59,10 @@ class RunRecord:
 def read_run(run_dir: str | Path) -> RunRecord:
     """Check a run folder and find its newest checkpoint (nothing is loaded yet)."""
     from legion.train.checkpoint import latest_checkpoint
-    from legion.train.config import TrainConfig
-    from legion.train.rundir import RUN_FORMAT
+    from legion.train.rundir import read_run_config
 
     path = Path(run_dir)
-    if not path.is_dir():
-        raise LegionError(f"no run folder at {path}")
-    cfg_file = path / "config.json"
-    if not cfg_file.is_file():
-        raise LegionError(
-            f"{path} is not a run folder (it has no config.json; `legion train --out DIR` "
-            "writes one)"
-        )
-    try:
-        data = json.loads(cfg_file.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise LegionError(f"{cfg_file} cannot be read as JSON: {err}") from None
-    if not isinstance(data, dict):
-        raise LegionError(f"{cfg_file} is not a run configuration (not a JSON object)")
-    found = data.get("format")
-    trained_with = str((data.get("versions") or {}).get("legion-rl", "unknown"))
-    if found != RUN_FORMAT:
-        raise LegionError(
-            f"{path}: incompatible run folder: its format is {found!r}, this version of LEGION "
-            f"reads {RUN_FORMAT!r} (the run was written by LEGION {trained_with}; deploy it with "
-            "that version, or train it again)"
-        )
-    try:
-        cfg = TrainConfig.from_dict(data["config"])
-        tasks = tuple(str(t) for t in data["tasks"])
-    except (KeyError, TypeError, ValueError, LegionError) as err:
-        raise LegionError(
-            f"{cfg_file}: the run's configuration does not fit this version of LEGION "
-            f"({type(err).__name__}: {err}); it was written by LEGION {trained_with}"
-        ) from None
-    if not tasks:
-        raise LegionError(f"{cfg_file} lists no tasks")
+    cfg, tasks, trained_with = read_run_config(path)
     ckpt = latest_checkpoint(path)
     if ckpt is None:
         raise LegionError(
@@ -128,8 +95,14 @@ def _device(spec: str) -> torch.device:
         dev = torch.device(spec)
     except (RuntimeError, TypeError) as err:
         raise LegionError(f"unknown device {spec!r}: {err}") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise LegionError(f"device {spec!r} is not available here (no CUDA device); use cpu")
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise LegionError(f"device {spec!r} is not available here (no CUDA device); use cpu")
+        count = torch.cuda.device_count()
+        if dev.index is not None and dev.index >= count:
+            raise LegionError(f"device {spec!r} is not available here ({count} CUDA device(s))")
+    elif dev.type != "cpu":
+        raise LegionError(f"device {spec!r}: only cpu and cuda devices are supported")
     return dev
 
 
@@ -141,9 +114,9 @@ def _load_networks(run: RunRecord, device: torch.device) -> RunView:
 
     tensors, _ = load_model(run.checkpoint)
     catalogue = load_catalogue()
-    method, sac = build_policy(run.config, len(run.tasks), device)
-    view = RunView(run.config, sac, device, run.tasks, catalogue)
     try:
+        method, sac = build_policy(run.config, len(run.tasks), device)
+        view = RunView(run.config, sac, device, run.tasks, catalogue)
         method.setup(view)
         view.sac.load_state_dict(tensors["sac"])
         method.load_state_dict(tensors["method"])
@@ -293,12 +266,13 @@ class FrozenAgent:
         self.last_components: list[int] | None = None
 
     def prepare(self, instruction: str) -> None:
-        """Embed (or resolve) the instruction and run one forward pass, outside the control
-        loop; neither changes the actions that follow."""
+        """Embed (or resolve) the instruction and run the task encoder once, outside the
+        control loop; neither draws random numbers nor changes the actions that follow."""
         cond = self.condition(instruction)
-        with torch.no_grad():
-            obs = torch.zeros(1, self.obs_dim, device=self.device)
-            self._forward(obs, cond, "mean", record=False)
+        if self.is_legion and cond.side is not None:
+            with torch.no_grad():
+                obs = torch.zeros(1, self.obs_dim, device=self.device)
+                self.method.model.encode_side(obs, cond.side)
 
     def act(self, observation: np.ndarray, instruction: str) -> np.ndarray:
         obs = np.asarray(observation, dtype=np.float32)

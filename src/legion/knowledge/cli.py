@@ -69,7 +69,9 @@ def register(subparsers: Any) -> None:
     probe.add_argument("run_dir", metavar="RUN_DIR", help="a run folder with a checkpoint")
     probe.add_argument("--episodes", type=int, default=1, help="episodes per entry (default 1)")
     probe.add_argument(
-        "--z-mode", choices=("sample", "mean", "recall"), default="mean", help="default mean"
+        "--z-mode",
+        choices=("sample", "mean", "recall"),
+        help="how z is formed (default: the run's legion.eval_z_mode)",
     )
     probe.add_argument(
         "--layout-mode", choices=("fixed", "random"), help="layouts (default: the run's)"

@@ -95,15 +95,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     from legion.train.lifelong import make_learner
 
     if args.resume:
+        from legion.train.rundir import read_run_config
+
         run_dir = Path(args.resume)
-        cfg_file = run_dir / "config.json"
-        if not cfg_file.exists():
-            raise LegionError(f"{run_dir} is not a run folder (it has no config.json)")
-        try:
-            saved = json.loads(cfg_file.read_text())["config"]
-            cfg = TrainConfig.from_dict(saved)
-        except (json.JSONDecodeError, KeyError, TypeError) as err:
-            raise LegionError(f"{cfg_file} is not a valid run configuration: {err}") from None
+        cfg, _, _ = read_run_config(run_dir)
         if overrides:
             from legion.train.config import apply_overrides
 

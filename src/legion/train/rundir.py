@@ -38,6 +38,51 @@ from legion.errors import LegionError
 #: The format of a run folder, recorded in its ``config.json`` (``"format"``); readers of run
 #: folders (resume, deployment) check it.
 RUN_FORMAT = "legion.run/1"
+
+
+def read_run_config(run_dir: str | Path) -> tuple[Any, tuple[str, ...], str]:
+    """A run folder's resolved configuration (a :class:`~legion.train.config.TrainConfig`),
+    its tasks and the LEGION version that wrote it, after checking that the folder is a run
+    folder of :data:`RUN_FORMAT`. Keys added to the configuration since the run was written
+    hold their defaults. Raises :class:`LegionError` naming the file and the problem."""
+    from legion.train.config import TrainConfig
+
+    path = Path(run_dir)
+    if not path.is_dir():
+        raise LegionError(f"no run folder at {path}")
+    cfg_file = path / "config.json"
+    if not cfg_file.is_file():
+        raise LegionError(
+            f"{path} is not a run folder (it has no config.json; `legion train --out DIR` "
+            "writes one)"
+        )
+    try:
+        data = json.loads(cfg_file.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise LegionError(f"{cfg_file} cannot be read as JSON: {err}") from None
+    if not isinstance(data, dict):
+        raise LegionError(f"{cfg_file} is not a run configuration (not a JSON object)")
+    found = data.get("format")
+    trained_with = str((data.get("versions") or {}).get("legion-rl", "unknown"))
+    if found != RUN_FORMAT:
+        raise LegionError(
+            f"{path}: incompatible run folder: its format is {found!r}, this version of LEGION "
+            f"reads {RUN_FORMAT!r} (the run was written by LEGION {trained_with}; use that "
+            "version, or train it again)"
+        )
+    try:
+        cfg = TrainConfig.from_dict(data["config"])
+        tasks = tuple(str(t) for t in data["tasks"])
+    except (KeyError, TypeError, ValueError, LegionError) as err:
+        raise LegionError(
+            f"{cfg_file}: the run's configuration does not fit this version of LEGION "
+            f"({type(err).__name__}: {err}); it was written by LEGION {trained_with}"
+        ) from None
+    if not tasks:
+        raise LegionError(f"{cfg_file} lists no tasks")
+    return cfg, tasks, trained_with
+
+
 TRAIN_FIELDS = [
     "step",
     "task",

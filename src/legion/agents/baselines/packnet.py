@@ -245,7 +245,8 @@ class PackNet(OneHot):
     def load_state_dict(self, state: dict[str, Any]) -> None:
         for n in self.owner:
             self.owner[n].copy_(state["owner"][n])
-        self.snapshot = {n: t.clone() for n, t in state["snapshot"].items()}
+        params = self.parameters()  # the snapshot lives where the weights do (CPU or GPU)
+        self.snapshot = {n: t.to(params[n].device, copy=True) for n, t in state["snapshot"].items()}
         self.task_slot.copy_(state["task_slot"])
         self.slot = int(state["slot"])
         self.pruned = bool(state["pruned"])

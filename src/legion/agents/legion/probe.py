@@ -5,8 +5,10 @@ encoder no longer puts the task's data in the task's knowledge component) or dow
 latent is right, the policy behind it is not). The probe separates the two. It runs every
 task's environment with the latent inferred from *every* task's instruction, so that
 
-* entry ``(i, j)`` = success on task i when the agent is told task j's instruction;
-* the diagonal is the agent's ordinary evaluation;
+* entry ``(i, j)`` = success on task i when the agent is told task j's instruction (its
+  first description, embedded online as a deployed agent does);
+* the diagonal is the frozen agent on its own tasks (with the run's default
+  ``language_mode=canonical`` the instruction's vector is the training vector exactly);
 * ``components[i][j]`` = the knowledge component the latents fell in most often.
 
 A diagonal failure whose component is the task's own (and whose row succeeds with no other
@@ -67,15 +69,20 @@ def cross_conditioning(
     run_dir: str | Path,
     *,
     episodes: int = 1,
-    z_mode: str = "mean",
+    z_mode: str | None = None,
     layout_mode: str | None = None,
 ) -> ProbeResult:
     """Success of each task's environment under each task's instruction (see module doc),
-    with the run's frozen agent (its latest checkpoint), deterministic actions, and the
-    run's evaluation layouts (``layout_mode`` overrides the run's)."""
+    with the run's frozen agent (its latest checkpoint), deterministic actions, the run's
+    evaluation z mode (``legion.eval_z_mode``; ``z_mode`` overrides it) and layouts
+    (``layout_mode`` overrides them)."""
     from legion.deploy.agents import load_frozen_agent
+    from legion.deploy.frozen import read_run
     from legion.tasks.evaluate import Evaluator
 
+    if z_mode is None:
+        legion_cfg = getattr(read_run(run_dir).config, "legion", None)
+        z_mode = legion_cfg.eval_z_mode if legion_cfg is not None else "sample"
     agent = load_frozen_agent(run_dir, z_mode=z_mode)
     cfg = agent.run.config
     tasks = list(agent.run.tasks)
