@@ -164,3 +164,20 @@ def test_the_table_stream_preset_resolves_to_the_commands_subtasks():
     assert cfg.sac == quick.sac and cfg.legion == quick.legion
     assert cfg.replay.capacity >= stream.total_steps
     assert "table-stream" in PRESET_HELP and "table-stream" in PRESETS
+
+
+def test_a_repetition_is_the_single_command_at_its_seed(tmp_path, capsys):
+    """Repetition i of `--orders N --seed S` is exactly `legion compose ... --seed S+i-1`:
+    the same order, layout, per-subtask outcome and step counts (scripted experts)."""
+    base = ["compose", "clean the table", "--policy", "expert", "--order", "random"]
+    base += ["--max-steps", "60", "--no-timeline", "--format", "json"]
+    main([*base, "--orders", "2", "--seed", "3", "--out", str(tmp_path / "many")])
+    main([*base, "--seed", "4", "--out", str(tmp_path / "one")])
+    capsys.readouterr()
+    many = json.loads((tmp_path / "many" / "orders" / "02" / "record.json").read_text())
+    one = json.loads((tmp_path / "one" / "record.json").read_text())
+    keep = ("seed", "order", "layout", "success")
+    assert {k: many[k] for k in keep} == {k: one[k] for k in keep}
+    assert [(s["task"], s["success"], s["steps"]) for s in many["subtasks"]] == [
+        (s["task"], s["success"], s["steps"]) for s in one["subtasks"]
+    ]
