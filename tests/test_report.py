@@ -528,3 +528,23 @@ def test_continual_world_columns_and_runs_recorded_before_a_config_key_existed(t
     for column, values in [("performance (CW)", perf), ("forgetting (CW)", forgot)]:
         s = aggregate_seeds(np.array(values))
         assert row[header.index(column)] == f"{float(s.mean):.2f} ± {float(s.std):.2f}"
+
+
+def test_random_stream_seeds_are_told_apart_by_their_order(runs, tmp_path):
+    """A `random` stream's seeds have one setting but different task orders: their matrices
+    are not stacked entry by entry, and each group's label names its order."""
+    summary = _summary(runs["finetune"])
+    paths = []
+    for seed, order in [(1, ["reach", "drawer-close"]), (2, ["drawer-close", "reach"])]:
+        data = _with_seed(summary, seed, [[1.0, 0.0], [0.0, 1.0]])
+        data["config"]["config"]["stream"] = "random"
+        data["stream"]["tasks"] = order
+        data["tasks"] = order
+        path = tmp_path / f"random{seed}.json"
+        path.write_text(json.dumps(data))
+        paths.append(path)
+    markdown = render_markdown(
+        make_report([load_run(p) for p in paths], ReportOptions(tsne_snapshots=0, progress=False))
+    )
+    labels = [r[0] for r in _md_table(markdown, "Methods compared")[1:]]
+    assert labels == ["finetune (order=reach,drawer-close)", "finetune (order=drawer-close,reach)"]

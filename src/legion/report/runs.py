@@ -396,11 +396,17 @@ def group_runs(runs: Sequence[RunRecord]) -> list[RunGroup]:
         group.runs.sort(key=lambda r: r.seed)
     for agent in {g.agent for g in groups}:
         same = [g for g in groups if g.agent == agent]
-        flats = [_flatten(g.first.setting) for g in same]
+        # the task order too: a `random` stream's setting is the same for every seed while
+        # its order is not, and matrices of different orders are not stacked entry by entry
+        flats = [
+            _flatten(g.first.setting) | {"order": ",".join(g.first.stream_tasks)} for g in same
+        ]
         keys = sorted({k for f in flats for k in f}, key=_label_rank)
         varying = [
             k for k in keys if len({json.dumps(f.get(k, None), default=str) for f in flats}) > 1
         ]
+        if "stream" in varying and "order" in varying:
+            varying.remove("order")  # an explicit list of tasks already names the order
         for g, flat in zip(same, flats):
             g.differs = {k: flat.get(k) for k in varying}
             extra = ", ".join(f"{k}={flat.get(k)}" for k in varying[:2])
