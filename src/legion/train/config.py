@@ -98,6 +98,22 @@ TABLE_STREAM = (
 
 PAPER_SAC = SACConfig(hidden=300, layers=4, style="paper", batch_size=512)
 
+#: Network sizes and LEGION schedules of the presets that run on a 2-core CPU (`quick`,
+#: `table-stream`): the measured choice of docs/training.md.
+CPU_SIZES: dict[str, Any] = {
+    "sac": {"hidden": 256, "layers": 2, "style": "relu", "batch_size": 128},
+    "legion": {
+        "embed_reduction": "mean",
+        "encoder_hidden": 256,
+        "encoder_layers": 2,
+        "decoder_hidden": 256,
+        "decoder_layers": 2,
+        "upstream_every": 10,
+        "first_fit_step": 5_000,
+        "refit_every": 10_000,
+    },
+}
+
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {
         "stream": "easy-to-hard",
@@ -118,17 +134,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "eval_every": 5_000,
         "eval_episodes": 10,
         "checkpoint_every": 20_000,
-        "sac": {"hidden": 256, "layers": 2, "style": "relu", "batch_size": 128},
-        "legion": {
-            "embed_reduction": "mean",
-            "encoder_hidden": 256,
-            "encoder_layers": 2,
-            "decoder_hidden": 256,
-            "decoder_layers": 2,
-            "upstream_every": 10,
-            "first_fit_step": 5_000,
-            "refit_every": 10_000,
-        },
+        **CPU_SIZES,
     },
     "table-stream": {
         "stream": ",".join(TABLE_STREAM),
@@ -138,17 +144,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "eval_every": 10_000,
         "eval_episodes": 10,
         "checkpoint_every": 50_000,
-        "sac": {"hidden": 256, "layers": 2, "style": "relu", "batch_size": 128},
-        "legion": {
-            "embed_reduction": "mean",
-            "encoder_hidden": 256,
-            "encoder_layers": 2,
-            "decoder_hidden": 256,
-            "decoder_layers": 2,
-            "upstream_every": 10,
-            "first_fit_step": 5_000,
-            "refit_every": 10_000,
-        },
+        **CPU_SIZES,
     },
     "smoke": {
         "stream": "reach,drawer-close",
