@@ -360,3 +360,19 @@ def test_cli_deploys_a_run_folder_end_to_end(smoke_agent_run, tmp_path, capsys):
     assert sub["status"] in ("success", "step_limit") and 1 <= sub["steps"] <= 40
     assert sub["timing"]["inference"]["n"] == sub["steps"]
     assert summary["stop_reason"] == "deployment finished"
+
+
+def test_a_run_folder_does_not_choose_a_local_encoder(smoke_agent_run, tmp_path):
+    """A run whose config names a local model folder as its sentence encoder loads only when
+    the caller names that encoder: copying a run folder must not make a machine load (and
+    run the code of) a model the folder points at."""
+    run = tmp_path / "run"
+    shutil.copytree(smoke_agent_run, run)
+    local = str(tmp_path / "some-local-model")
+    data = json.loads((run / "config.json").read_text())
+    data["config"]["legion"]["language_encoder"] = local
+    (run / "config.json").write_text(json.dumps(data))
+    with pytest.raises(LegionError, match="local sentence encoder .*name it yourself"):
+        load_frozen_agent(run)
+    with pytest.raises(LegionError, match="local sentence encoder"):
+        load_frozen_agent(run, encoder="minilm")

@@ -362,6 +362,29 @@ class FrozenAgent:
         return sac.act(obs, z, self.deterministic)
 
 
+def _run_encoders(cfg: Any) -> set[str]:
+    """The sentence encoders a run's configuration names (LEGION's, FiLM's, CARE's)."""
+    names = {getattr(getattr(cfg, "legion", None), "language_encoder", None)}
+    options = getattr(getattr(cfg, "method", None), cfg.agent.replace("-", "_"), None)
+    names.add(getattr(options, "language_encoder", None))
+    return {n for n in names if n}
+
+
+def _check_encoders(run: RunRecord, encoder: str | None) -> None:
+    """A run folder does not choose which local model gets loaded: a run trained with a
+    local sentence encoder (a folder path rather than the packaged ``minilm``) loads only
+    when the caller names that encoder itself."""
+    from legion.language import DEFAULT_ENCODER
+
+    local = sorted(n for n in _run_encoders(run.config) if n != DEFAULT_ENCODER)
+    if local and encoder not in local:
+        raise LegionError(
+            f"{run.path}: the run was trained with the local sentence encoder {local[0]!r}; a run "
+            "folder does not choose which local model is loaded, so name it yourself: "
+            f"encoder={local[0]!r} (legion deploy --encoder {local[0]})"
+        )
+
+
 def load_frozen_agent(
     run_dir: str | Path,
     *,
@@ -383,6 +406,7 @@ def load_frozen_agent(
     if z_mode not in Z_MODES:
         raise LegionError(f"unknown z mode {z_mode!r}; valid: {', '.join(Z_MODES)}")
     run = read_run(run_dir)
+    _check_encoders(run, encoder)
     dev = _device(device)
     view = _load_networks(run, dev)
     modules = _freeze(view)
