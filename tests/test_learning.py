@@ -47,7 +47,7 @@ def test_finetuning_forgets_and_learns_each_task(tmp_path):
 
     Measured (docs/results.md): seed 0, one thread, the `quick` preset (reach, drawer-close,
     handle-press, 40k steps each) learns every task (diagonal 1.0, 1.0, 1.0) and reach falls
-    to 0 as soon as drawer-close is trained; about 35 min on one core of the 2-core CPU.
+    to 0 by the end of the stream; about 19 min on one core of the 2-core CPU.
     """
     cfg = resolve_config(
         "quick",
