@@ -28,6 +28,17 @@ def read_csv(path: Path) -> list[list[str]]:
         return list(csv.reader(f))
 
 
+def training_rows(run: Path) -> list[list[str]]:
+    """``train.csv`` without its wall-clock column (``steps_per_s``), which no resume repeats."""
+    return [r[:-1] for r in read_csv(Path(run) / "train.csv")]
+
+
+def assert_same_curves(run: Path, reference: Path) -> None:
+    """A resumed run wrote the evaluation curves and training statistics of the reference."""
+    assert read_csv(Path(run) / "eval.csv") == read_csv(Path(reference) / "eval.csv")
+    assert training_rows(run) == training_rows(reference)
+
+
 def kill_after_checkpoint(args: list[str], out: Path, checkpoint: str, timeout: float = 180):
     """Start ``legion ARGS`` writing into ``out``, wait until its newest checkpoint is at least
     ``checkpoint`` (e.g. ``"step-000000000600"``) and training has moved on, then SIGKILL it."""

@@ -13,7 +13,7 @@ from legion.replay import Reservoir as ReservoirBuffer
 from legion.train.config import resolve_config
 from legion.train.lifelong import Learner
 from legion.train.rundir import CSV_FILES
-from runtools import legion, read_csv
+from runtools import assert_same_curves, legion, read_csv
 
 AGENTS = ["finetune", "l2", "ewc", "packnet", "agem", "reservoir", "perfect-memory"]
 
@@ -89,11 +89,7 @@ def test_resume_after_sigkill_mid_task_continues_bit_for_bit(tmp_path, runs, age
     assert proc.returncode == -9, proc.stderr
     assert (out / "checkpoints" / "LATEST").read_text().strip() == "step-000000000450"
     cli("train", "--resume", str(out))
-    assert read_csv(out / "eval.csv") == read_csv(reference / "eval.csv")
-    # train.csv without its wall-clock column (steps_per_s)
-    assert [r[:-1] for r in read_csv(out / "train.csv")] == [
-        r[:-1] for r in read_csv(reference / "train.csv")
-    ]
+    assert_same_curves(out, reference)
     assert read_csv(out / "episodes.csv") == read_csv(reference / "episodes.csv")
     ref_state = torch.load(
         reference / "checkpoints" / "step-000000000600" / "model.pt", weights_only=True

@@ -15,7 +15,7 @@ from legion.errors import LegionError
 from legion.train.config import resolve_config
 from legion.train.lifelong import make_learner
 from legion.train.multitask import ALL_TASKS, MultitaskLearner
-from runtools import legion, read_csv
+from runtools import assert_same_curves, legion, read_csv
 
 OBS, N_TASKS, EMB, ACT = 5, 3, 8, 4
 AGENTS = ["mtsac", "film", "care", "legion"]
@@ -249,10 +249,7 @@ def test_multitask_resume_after_sigkill_continues_bit_for_bit(tmp_path, runs, ag
     assert proc.returncode == -9, proc.stderr
     assert (out / "checkpoints" / "LATEST").read_text().strip() == "step-000000000200"
     assert main(["train", "--resume", str(out)]) == 0
-    assert read_csv(out / "eval.csv") == read_csv(reference / "eval.csv")
-    assert [r[:-1] for r in read_csv(out / "train.csv")] == [
-        r[:-1] for r in read_csv(reference / "train.csv")
-    ]
+    assert_same_curves(out, reference)
     assert read_csv(out / "episodes.csv") == read_csv(reference / "episodes.csv")
     name = "step-000000000400"
     ref = torch.load(reference / "checkpoints" / name / "model.pt", weights_only=True)

@@ -14,6 +14,7 @@ from legion.errors import LegionError
 from legion.train.config import resolve_config
 from legion.train.lifelong import Learner, NonFiniteError
 from runtools import kill_after_checkpoint, legion, read_csv
+from runtools import training_rows as train_rows
 
 #: A very small stream: two tasks, 600 steps each, tiny networks, one thread.
 TINY = [
@@ -185,11 +186,6 @@ cli = legion
 
 def eval_rows(run):
     return read_csv(run / "eval.csv")
-
-
-def train_rows(run):
-    """train.csv without its wall-clock column (steps_per_s)."""
-    return [r[:-1] for r in read_csv(run / "train.csv")]
 
 
 def train_args(out):

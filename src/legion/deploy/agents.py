@@ -25,32 +25,14 @@ if TYPE_CHECKING:
 AGENT_KINDS = ("expert", "random", "adversarial")
 
 
-def load_frozen_agent(
-    run_dir: str | Path,
-    *,
-    device: str = "cpu",
-    z_mode: str = "sample",
-    encoder: str | None = None,
-    deterministic: bool = True,
-    seed: int = 0,
-) -> FrozenAgent:
-    """The trained agent of a run folder, frozen (eval mode, no gradients), as an
-    :class:`~legion.deploy.interface.Agent`: for LEGION its task encoder, knowledge space and
-    actor, with instructions embedded online by the run's sentence encoder (``encoder``
-    overrides it) and ``z_mode`` choosing how the latent is formed (``sample``, ``mean`` of
-    the encoder's posterior, or ``recall``: the mean of the knowledge-space component it is
-    assigned to); for other methods their actor and task conditioning. The agent's
-    ``obs_layout`` is the run's observation layout. See :mod:`legion.deploy.frozen`."""
+def load_frozen_agent(run_dir: str | Path, **options: Any) -> FrozenAgent:
+    """The trained agent of a run folder, frozen, as an :class:`~legion.deploy.interface.Agent`
+    (keywords ``device``, ``z_mode``, ``encoder``, ``deterministic``, ``seed``): see
+    :func:`legion.deploy.frozen.load_frozen_agent`. Imported on first use, so this module
+    stays light."""
     from legion.deploy.frozen import load_frozen_agent as load
 
-    return load(
-        run_dir,
-        device=device,
-        z_mode=z_mode,
-        encoder=encoder,
-        deterministic=deterministic,
-        seed=seed,
-    )
+    return load(run_dir, **options)
 
 
 def resolve_task(instruction: str, catalogue=None, encoder: str | None = None) -> str:
