@@ -95,3 +95,36 @@ def test_bad_input():
         fewshot_improvement(STEPS, ramp(T), ramp(T), 0)
     with pytest.raises(LegionError, match="two points"):
         success_integral([0.0], [1.0])
+
+
+def test_visit_curves_cut_each_visit_out_of_the_evaluations():
+    from legion.metrics import loop_improvements, visit_curves
+
+    # stream a, b looped twice, 10 steps per task, evaluations every 5 steps
+    trained = ["a", "a", "b", "b", "a", "a", "b", "b"]
+    loop_of = [0, 0, 0, 0, 1, 1, 1, 1]
+    steps = [5, 10, 15, 20, 25, 30, 35, 40]
+    into = [5, 10, 5, 10, 5, 10, 5, 10]
+    success_a = [0.2, 0.6, 0.5, 0.4, 0.8, 1.0, 1.0, 1.0]
+    curves = visit_curves(steps, into, loop_of, trained, success_a, "a", 2)
+    np.testing.assert_array_equal(curves[0][0], [0, 5, 10])
+    np.testing.assert_array_equal(curves[0][1], [0.0, 0.2, 0.6])  # nothing before: 0.0
+    np.testing.assert_array_equal(curves[1][1], [0.4, 0.8, 1.0])  # step 20 opens loop 2
+    f = loop_improvements(curves, task_steps=10)
+    # trapezoids: loop 1 (0.1 + 0.4) * 5 = 2.5, loop 2 (0.6 + 0.9) * 5 = 7.5 -> 5 / 10
+    assert f == {(0, 1): pytest.approx(0.5)}
+    assert visit_curves(steps, into, loop_of, trained, success_a, "c", 2)[1][0].size == 0
+
+
+def test_loop_improvements_leave_out_loops_evaluated_at_different_steps():
+    from legion.metrics import loop_improvements
+
+    curves = [([0, 5, 10], [0, 0.5, 1]), ([0, 4, 10], [0, 1, 1]), ([0, 5, 10], [1, 1, 1])]
+    assert set(loop_improvements(curves, task_steps=10)) == {(0, 2)}
+
+
+def test_visit_curves_reject_evaluations_of_different_lengths():
+    from legion.metrics import visit_curves
+
+    with pytest.raises(LegionError, match="one entry per evaluation"):
+        visit_curves([5, 10], [5], [0, 0], ["a", "a"], [0.1, 0.2], "a", 1)

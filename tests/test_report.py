@@ -476,6 +476,12 @@ def test_multitask_summary_has_a_one_column_matrix_and_joins_the_comparison(runs
     rows = _md_table(markdown, "Methods compared")
     assert rows[1][0].startswith("finetune (mode=multitask")
     assert rows[1][3:6] == ["0.75", "NA", "NA"]
+    # a multi-task warm-up is warmup_steps rounds of one step per task
+    from legion.report.plots import first_update_step
+
+    warmup = lifelong["config"]["config"]["warmup_steps"]
+    assert first_update_step(load_run(runs["finetune"])) == warmup
+    assert first_update_step(load_run(path)) == warmup * len(lifelong["tasks"])
 
 
 def test_grouping_counts_only_the_runs_own_method_settings(runs, tmp_path):

@@ -345,13 +345,7 @@ class FrozenAgent:
         assert cond.side is not None
         mu, logvar = self.method.model.encode_side(obs, cond.side.expand(n, -1))
         k = self.method.component_index(mu)
-        if mode == "sample":
-            eps = torch.randn(mu.shape, generator=self._gen, device=mu.device, dtype=mu.dtype)
-            z = self.method.model.reparameterize(mu, logvar, eps)
-        elif mode == "recall" and k is not None:
-            z = self.method.recall(mu)
-        else:
-            z = mu
+        z = self.method.form_z(mu, logvar, mode, generator=self._gen)
         if record and k is not None:
             ids = self.component_ids()
             assert ids is not None

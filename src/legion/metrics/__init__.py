@@ -39,7 +39,9 @@ if TYPE_CHECKING:
     from legion.metrics.fewshot import (
         fewshot_improvement,
         fewshot_improvement_matrix,
+        loop_improvements,
         success_integral,
+        visit_curves,
     )
     from legion.metrics.io import (
         LoopCurves,
@@ -74,7 +76,9 @@ _EXPORTS = {
     "data_ratio": "data_ratio",
     "fewshot_improvement": "fewshot",
     "fewshot_improvement_matrix": "fewshot",
+    "loop_improvements": "fewshot",
     "success_integral": "fewshot",
+    "visit_curves": "fewshot",
     "LoopCurves": "io",
     "read_curves": "io",
     "read_success_matrix": "io",
@@ -111,6 +115,7 @@ __all__ = [
     "forward_transfer",
     "forward_transfer_printed",
     "lifelong_metrics",
+    "loop_improvements",
     "mean_forgetting",
     "mean_forward_transfer",
     "mean_forward_transfer_printed",
@@ -119,6 +124,7 @@ __all__ = [
     "success_auc",
     "success_integral",
     "success_matrix_from_evaluations",
+    "visit_curves",
     "write_success_matrix",
     "zero_shot_success",
 ]

@@ -12,6 +12,8 @@ rounding (for example reach: 19.63 % + 3.08 % = 22.71 %).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -25,7 +27,13 @@ from legion.metrics._validate import (
     scalar_or_array,
 )
 
-__all__ = ["fewshot_improvement", "fewshot_improvement_matrix", "success_integral"]
+__all__ = [
+    "fewshot_improvement",
+    "fewshot_improvement_matrix",
+    "loop_improvements",
+    "success_integral",
+    "visit_curves",
+]
 
 
 def success_integral(steps: ArrayLike, success: ArrayLike) -> FloatArray | float:
@@ -103,3 +111,62 @@ def fewshot_improvement_matrix(
             if a != b:
                 result[a, b] = fewshot_improvement(steps, curves[a], curves[b], task_steps, p_max)
     return result
+
+
+def visit_curves(
+    steps: ArrayLike,
+    step_in_task: ArrayLike,
+    loop_of: ArrayLike,
+    trained: Sequence[str],
+    success: ArrayLike,
+    task: str,
+    n_loops: int,
+) -> list[tuple[FloatArray, FloatArray]]:
+    """The curves eq. (4) compares: ``task``'s success during each of its visits, one
+    ``(step_in_task, success)`` pair per loop (the paper's Fig. 4c–g).
+
+    The inputs describe a run's evaluations, one entry each: global ``steps``, steps into
+    the visit being trained (``step_in_task``), its loop (0-based ``loop_of``), the task
+    being ``trained``, and ``task``'s ``success``. A curve holds the evaluations made while
+    ``task`` trained, preceded at step 0 by the last evaluation at or before the visit's
+    start (0.0 when there is none); a loop in which ``task`` was never evaluated gives two
+    empty arrays.
+    """
+    at = as_float_array(steps, "steps")
+    into = as_float_array(step_in_task, "step_in_task")
+    loops = np.asarray(loop_of, dtype=int)
+    values = as_float_array(success, "success")
+    if not (at.shape == into.shape == loops.shape == values.shape == (len(trained),)):
+        raise LegionError(
+            "steps, step_in_task, loop_of, trained and success must have one entry per "
+            f"evaluation; got {at.shape}, {into.shape}, {loops.shape}, {len(trained)}, "
+            f"{values.shape}"
+        )
+    is_task = np.array([t == task for t in trained], dtype=bool)
+    out = []
+    for loop in range(n_loops):
+        rows = np.flatnonzero(is_task & (loops == loop))
+        if not rows.size:
+            out.append((np.zeros(0), np.zeros(0)))
+            continue
+        start = at[rows[0]] - into[rows[0]]
+        before = np.flatnonzero(at <= start)
+        first = values[before[-1]] if before.size else 0.0
+        out.append((np.concatenate([[0.0], into[rows]]), np.concatenate([[first], values[rows]])))
+    return out
+
+
+def loop_improvements(
+    curves: Sequence[tuple[ArrayLike, ArrayLike]], task_steps: float, p_max: float = 1.0
+) -> dict[tuple[int, int], float]:
+    """Eq. (4) between every earlier loop ``a`` and later loop ``b`` of one task, from its
+    :func:`visit_curves`: ``{(a, b): f}``. Pairs whose curves were not evaluated at the same
+    steps (or hold fewer than two points) are left out."""
+    out: dict[tuple[int, int], float] = {}
+    for a in range(len(curves)):
+        for b in range(a + 1, len(curves)):
+            (sa, pa), (sb, pb) = curves[a], curves[b]
+            sa, sb = np.asarray(sa, dtype=float), np.asarray(sb, dtype=float)
+            if sa.size >= 2 and np.array_equal(sa, sb):
+                out[a, b] = float(fewshot_improvement(sa, pa, pb, task_steps, p_max))
+    return out

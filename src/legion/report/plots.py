@@ -12,7 +12,7 @@ import numpy as np
 
 from legion.report.knowledge import ComponentHistory, Snapshot
 from legion.report.reference import PublishedCurve
-from legion.report.runs import RunGroup
+from legion.report.runs import RunGroup, RunRecord
 from legion.report.tables import on_common_grid, seed_curve
 
 if TYPE_CHECKING:
@@ -202,6 +202,13 @@ def average_success_figure(group: RunGroup, published: PublishedCurve | None) ->
     return _png(fig)
 
 
+def first_update_step(run: RunRecord) -> float:
+    """Global env step of a run's first update: after the warm-up, which in a multi-task
+    run is that many rounds of one step in every task."""
+    warmup = float(run.config.get("warmup_steps", 0) or 0)
+    return warmup * len(run.tasks) if run.mode == "multitask" else warmup
+
+
 def data_ratio_figure(group: RunGroup) -> bytes:
     """Each task's share of the sampled training batches over training (Fig. 4b), mean over
     seeds, stacked."""
@@ -212,8 +219,8 @@ def data_ratio_figure(group: RunGroup) -> bytes:
     steps, stacked = on_common_grid([r.ratio_steps for r in group.runs], shares)
     mean = stacked.mean(axis=0)
     # a record holds the batches sampled since the previous one; the first window opens
-    # with the first update, after the warm-up steps
-    start = float(run.config.get("warmup_steps", 0) or 0)
+    # with the first update
+    start = first_update_step(run)
     if steps.size and start < steps[0]:
         steps = np.concatenate([[start], steps])
         mean = np.concatenate([mean[:1], mean])

@@ -20,11 +20,12 @@ from legion.metrics import (
     average_success,
     cw_forgetting,
     cw_performance,
-    fewshot_improvement,
     forgetting,
     forward_transfer,
+    loop_improvements,
     mean_forgetting,
     mean_forward_transfer,
+    visit_curves,
 )
 from legion.report.runs import RunGroup, RunRecord
 
@@ -307,26 +308,16 @@ def comparison_table(groups: Sequence[RunGroup]) -> Table:
 
 def loop_curves(run: RunRecord, task: str) -> list[tuple[np.ndarray, np.ndarray]]:
     """Success of ``task`` during each of its visits, one ``(step_in_task, success)`` per
-    loop (Fig. 4c–g): the evaluations made while the task trained, preceded by the last
-    evaluation before the visit as its value at step 0 (0.0 when there is none)."""
-    column = run.tasks.index(task)
-    out = []
-    for loop in range(run.loops):
-        rows = [
-            k
-            for k in range(len(run.eval_steps))
-            if run.eval_loops[k] == loop and run.eval_trained[k] == task
-        ]
-        if not rows:
-            out.append((np.zeros(0), np.zeros(0)))
-            continue
-        start = run.eval_steps[rows[0]] - run.eval_step_in_task[rows[0]]
-        before = np.flatnonzero(run.eval_steps <= start)
-        first = run.eval_success[before[-1], column] if before.size else 0.0
-        steps = np.concatenate([[0.0], run.eval_step_in_task[rows]])
-        success = np.concatenate([[first], run.eval_success[rows, column]])
-        out.append((steps, success))
-    return out
+    loop (:func:`legion.metrics.visit_curves` on the run's evaluations)."""
+    return visit_curves(
+        run.eval_steps,
+        run.eval_step_in_task,
+        run.eval_loops,
+        run.eval_trained,
+        run.eval_success[:, run.tasks.index(task)],
+        task,
+        run.loops,
+    )
 
 
 def fewshot_table(group: RunGroup) -> Table | None:
@@ -340,11 +331,9 @@ def fewshot_table(group: RunGroup) -> Table | None:
     values = np.full((len(group.runs), len(tasks), len(pairs)), np.nan)
     for s, run in enumerate(group.runs):
         for i, task in enumerate(tasks):
-            curves = loop_curves(run, task)
-            for p, (a, b) in enumerate(pairs):
-                (sa, pa), (sb, pb) = curves[a], curves[b]
-                if len(sa) >= 2 and np.array_equal(sa, sb):
-                    values[s, i, p] = float(fewshot_improvement(sa, pa, pb, run.steps_per_task))
+            found = loop_improvements(loop_curves(run, task), run.steps_per_task)
+            for p, pair in enumerate(pairs):
+                values[s, i, p] = found.get(pair, np.nan)
     per_task = _aggregate(100 * values)
     with np.errstate(invalid="ignore"):
         task_mean = np.nanmean(100 * values, axis=1) if tasks else np.full((1, len(pairs)), np.nan)

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from legion.metrics import SuccessMatrix, fewshot_improvement, lifelong_metrics
+from legion.metrics import SuccessMatrix, lifelong_metrics, loop_improvements, visit_curves
 
 
 def _matrix_name(loop: int) -> str:
@@ -17,22 +17,18 @@ def _matrix_name(loop: int) -> str:
 
 
 def loop_curves(summary: dict[str, Any], task: str) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Success of ``task`` during each of its own visits: ``[(step_in_task, success), ...]``
-    per loop (the curves of the paper's Fig. 4c–g)."""
-    out = []
-    for loop in range(summary["stream"]["loops"]):
-        recs = [r for r in summary["evals"] if r["loop"] == loop and r["trained_task"] == task]
-        steps = np.array([0] + [r["step_in_task"] for r in recs], dtype=float)
-        # the evaluation just before the visit stands for its start (step 0)
-        before = [
-            r
-            for r in summary["evals"]
-            if r["step"] <= (recs[0]["step"] - recs[0]["step_in_task"] if recs else -1)
-        ]
-        start = before[-1]["success"][task] if before else 0.0
-        success = np.array([start] + [r["success"][task] for r in recs], dtype=float)
-        out.append((steps, success))
-    return out
+    """Success of ``task`` during each of its own visits (:func:`legion.metrics.visit_curves`
+    on the summary's evaluations)."""
+    evals = summary["evals"]
+    return visit_curves(
+        [r["step"] for r in evals],
+        [r["step_in_task"] for r in evals],
+        [r["loop"] for r in evals],
+        [r["trained_task"] for r in evals],
+        [r["success"][task] for r in evals],
+        task,
+        summary["stream"]["loops"],
+    )
 
 
 def matrix_columns(summary: dict[str, Any]) -> list[str]:
@@ -57,15 +53,8 @@ def compute_metrics(summary: dict[str, Any]) -> dict[str, Any]:
     if stream["loops"] > 1:
         improvement: dict[str, dict[str, float]] = {}
         for task in tasks:
-            curves = loop_curves(summary, task)
-            pairs = {}
-            for i in range(len(curves)):
-                for j in range(i + 1, len(curves)):
-                    (si, pi), (sj, pj) = curves[i], curves[j]
-                    if len(si) == len(sj) and np.array_equal(si, sj):
-                        f = fewshot_improvement(si, pi, pj, stream["steps_per_task"])
-                        pairs[f"{i + 1}->{j + 1}"] = float(f)
-            improvement[task] = pairs
+            pairs = loop_improvements(loop_curves(summary, task), stream["steps_per_task"])
+            improvement[task] = {f"{a + 1}->{b + 1}": f for (a, b), f in pairs.items()}
         metrics["fewshot_improvement"] = improvement
     evals = summary["evals"]
     if evals:

@@ -180,18 +180,30 @@ class Legion(Method):
         mean itself before the first fit)."""
         assert self.model is not None
         mu, logvar = self.model.encode(obs, task_id)
-        return self._finish(mu, logvar, mode)
+        return self.form_z(mu, logvar, mode)
 
     def latent_from_side(self, obs: torch.Tensor, side: torch.Tensor, mode: str) -> torch.Tensor:
         """z for observations with explicit side-information rows (an instruction embedded at
         run time, deployment) instead of task ids."""
         assert self.model is not None
         mu, logvar = self.model.encode_side(obs, side)
-        return self._finish(mu, logvar, mode)
+        return self.form_z(mu, logvar, mode)
 
-    def _finish(self, mu: torch.Tensor, logvar: torch.Tensor, mode: str) -> torch.Tensor:
+    def form_z(
+        self,
+        mu: torch.Tensor,
+        logvar: torch.Tensor,
+        mode: str,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """z from the encoder's mean and log-variance in one of the z modes: ``sample``
+        (reparameterised; noise from ``generator`` when given), ``recall`` (the most
+        responsible component's mean; the mean itself before the first fit) or ``mean``."""
         if mode == "sample":
-            return UpstreamModel.reparameterize(mu, logvar)
+            eps = None
+            if generator is not None:
+                eps = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
+            return UpstreamModel.reparameterize(mu, logvar, eps)
         if mode == "recall" and self._components is not None:
             return self.recall(mu)
         return mu
