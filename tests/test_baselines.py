@@ -217,7 +217,8 @@ def test_ewc_fisher_equals_per_sample_autograd():
         std = (lo + 0.5 * (hi - lo) * (torch.tanh(raw) + 1.0)).exp()
         per = {n: torch.zeros_like(p) for n, p in actor_params.items()}
         for k in range(ACT):
-            g_mu = torch.autograd.grad(mu[k], list(actor_params.values()), retain_graph=True)
+            m = torch.tanh(mu[k])  # Continual World differentiates the squashed mean
+            g_mu = torch.autograd.grad(m, list(actor_params.values()), retain_graph=True)
             g_sd = torch.autograd.grad(std[k], list(actor_params.values()), retain_graph=True)
             for n, gm, gs in zip(actor_params, g_mu, g_sd):
                 per[n] += (gm**2 + 2 * gs**2) / (std[k].detach() ** 2 + 1e-6)

@@ -2,14 +2,19 @@
 :mod:`legion.agents.baselines.l2` with each parameter weighted by the diagonal Fisher
 information of the task that just ended, estimated on that task's data and summed over tasks.
 
-Fisher of the actor, as Continual World derives it for SAC's Gaussian policy (before the tanh,
-a bijection that leaves the Fisher unchanged): for each sample ``s``,
+Fisher of the actor, computed as Continual World computes it for SAC's Gaussian policy: for
+each sample ``s``,
 
-    F_i(s) = Σ_j [ (∂μ_j/∂θ_i)² + 2 (∂σ_j/∂θ_i)² ] / (σ_j² + 1e-6),
+    F_i(s) = Σ_j [ (∂m_j/∂θ_i)² + 2 (∂σ_j/∂θ_i)² ] / (σ_j² + 1e-6),   m_j = tanh(μ_j),
 
-clipped below at 1e-5 and averaged over the samples. Fisher of the critics (used only with
-``regularize_critic``): the squared gradient of each twin's ``Q(s, a)``, averaged. Both are
-non-negative by construction.
+clipped below at 1e-5 and averaged over the samples; μ and σ are the Gaussian's mean and
+standard deviation before the tanh, m the squashed mean that Continual World's actor returns
+(its ``methods/ewc.py`` differentiates that output). The exact Fisher of the pre-tanh
+Gaussian would use ∂μ instead of ∂m and be larger by 1 / (1 − m²)² where actions saturate;
+the squashed form is kept so that Continual World's coefficient λ means what it meant there.
+
+Fisher of the critics (used only with ``regularize_critic``): the squared gradient of each
+twin's ``Q(s, a)``, averaged. Both are non-negative by construction.
 
 Hyperparameters, from Continual World (Wołczyk et al. 2021; awarelab/continual_world,
 ``examples/paper_cl_experiments.sh``, ``methods/ewc.py``, ``methods/regularization.py``):
@@ -95,7 +100,7 @@ class EWC(L2):
         def mean_and_std(p: dict[str, torch.Tensor], row: torch.Tensor) -> torch.Tensor:
             mu, raw = functional_call(sac.actor, p, (row[None],))[0, 0].chunk(2)
             log_std = lo + 0.5 * (hi - lo) * (torch.tanh(raw) + 1.0)  # SAC's squash
-            return torch.cat([mu, log_std.exp()])
+            return torch.cat([torch.tanh(mu), log_std.exp()])  # squashed mean, as CW
 
         sums = {n: torch.zeros_like(p) for n, p in params.items()}
         for rows in x.split(_chunk(params, 2 * sac.action_dim)):
