@@ -465,3 +465,20 @@ def test_run_configs_without_the_new_sections_load_with_defaults():
     del old["method"], old["mode"]
     cfg = TrainConfig.from_dict(old)
     assert cfg.mode == "lifelong" and cfg.method.agem.memory_per_task == 10_000
+
+
+def test_a_stream_files_steps_per_task_sizes_the_loop_and_the_buffers(tmp_path):
+    """A stream file's own steps_per_task is the run's: the loop, perfect memory's capacity
+    and the recorded config all use it."""
+    from legion.train.config import resolve_config
+    from legion.train.lifelong import Learner
+
+    stream = tmp_path / "stream.toml"
+    stream.write_text('tasks = ["reach", "drawer-close"]\nsteps_per_task = 700\n')
+    cfg = resolve_config("smoke", ["agent=perfect-memory", f"stream={stream}", "threads=1"])
+    assert cfg.steps_per_task == 1_500  # the preset's
+    learner = Learner(cfg, tmp_path / "run")
+    assert learner.cfg.steps_per_task == learner.stream.steps_per_task == 700
+    assert learner.buffer.capacity == 1_400
+    recorded = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert recorded["config"]["steps_per_task"] == 700

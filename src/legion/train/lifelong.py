@@ -69,6 +69,10 @@ class Learner:
         self.device = torch.device(cfg.device)
         self.catalogue = load_catalogue()
         self.stream: Stream = self._make_stream()
+        if self.stream.steps_per_task != cfg.steps_per_task:
+            # a stream file's own steps_per_task wins: one number for the loop, the replay
+            # sizes and the recorded config
+            cfg = self.cfg = dataclasses.replace(cfg, steps_per_task=self.stream.steps_per_task)
         self.tasks = self.stream.unique_tasks
         self.schedule: list[TaskVisit] = self._make_schedule()
         self.obs_dim = OBS_LAYOUTS[cfg.obs_layout]
