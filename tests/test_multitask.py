@@ -268,6 +268,15 @@ def test_agents_refuse_the_mode_they_do_not_run_in(tmp_path):
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
+def test_multitask_mode_refuses_repeated_streams_from_the_config_or_a_stream_file(tmp_path):
+    with pytest.raises(LegionError, match="trains each task once: loops must be 0 or 1, got 2"):
+        make_learner(resolve_config("smoke", SMALL + ["loops=2"]), tmp_path / "a")
+    stream = tmp_path / "looped.toml"
+    stream.write_text('tasks = ["reach", "drawer-close"]\nloops = 3\n')
+    with pytest.raises(LegionError, match="got 3"):
+        make_learner(resolve_config("smoke", SMALL + [f"stream={stream}"]), tmp_path / "b")
+
+
 def test_method_options_shape_the_conditioned_networks(tmp_path):
     cfg = resolve_config("smoke", SMALL + ["agent=care", "method.care.experts=2"])
     learner = make_learner(cfg, tmp_path / "r")

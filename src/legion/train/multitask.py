@@ -41,17 +41,18 @@ class MultitaskLearner(Learner):
 
     def _make_stream(self) -> Stream:
         cfg = self.cfg
-        if cfg.loops > 1:
-            raise LegionError(
-                f"multitask mode trains each task once: loops must be 0 or 1, got {cfg.loops}"
-            )
-        return parse_stream(
+        stream = parse_stream(
             cfg.stream,
             steps_per_task=cfg.steps_per_task,
-            loops=1,
+            loops=max(cfg.loops, 1),
             seed=cfg.seed,
             catalogue=self.catalogue,
         )
+        if stream.loops > 1:  # the config's loops, or a stream file's
+            raise LegionError(
+                f"multitask mode trains each task once: loops must be 0 or 1, got {stream.loops}"
+            )
+        return stream
 
     def _make_schedule(self) -> list[TaskVisit]:
         return [TaskVisit(task=ALL_TASKS, index=-1, position=0, loop=0)]
