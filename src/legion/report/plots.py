@@ -236,9 +236,8 @@ def data_ratio_figure(group: RunGroup) -> bytes:
     ax.set_xlabel("global env step")
     ax.set_ylabel("share of the sampled batches")
     seeds = f"mean of {len(group.runs)} seeds" if len(group.runs) > 1 else f"seed {run.seed}"
-    ax.set_title(
-        f"{group.agent}: data ratio per task ({seeds}; dotted: task switches)", fontsize=10
-    )
+    switches = "" if run.mode == "multitask" else "; dotted: task switches"
+    ax.set_title(f"{group.agent}: data ratio per task ({seeds}{switches})", fontsize=10)
     ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
     return _png(fig)
 
