@@ -345,7 +345,7 @@ class FrozenAgent:
         assert cond.side is not None
         mu, logvar = self.method.model.encode_side(obs, cond.side.expand(n, -1))
         k = self.method.component_index(mu)
-        z = self.method.form_z(mu, logvar, mode, generator=self._gen)
+        z = self.method.form_z(mu, logvar, mode, generator=self._gen, component=k)
         if record and k is not None:
             ids = self.component_ids()
             assert ids is not None

@@ -195,22 +195,25 @@ class Legion(Method):
         logvar: torch.Tensor,
         mode: str,
         generator: torch.Generator | None = None,
+        component: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """z from the encoder's mean and log-variance in one of the z modes: ``sample``
         (reparameterised; noise from ``generator`` when given), ``recall`` (the most
-        responsible component's mean; the mean itself before the first fit) or ``mean``."""
+        responsible component's mean, ``component`` when the caller has it already; the
+        mean itself before the first fit) or ``mean``."""
         if mode == "sample":
             eps = None
             if generator is not None:
                 eps = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
             return UpstreamModel.reparameterize(mu, logvar, eps)
         if mode == "recall" and self._components is not None:
-            return self.recall(mu)
+            return self.recall(mu, component)
         return mu
 
-    def recall(self, z: torch.Tensor) -> torch.Tensor:
-        """Snap each row to the mean of its most responsible knowledge component."""
-        k = self.component_index(z)
+    def recall(self, z: torch.Tensor, component: torch.Tensor | None = None) -> torch.Tensor:
+        """Snap each row to the mean of its most responsible knowledge component (given as
+        ``component``, the rows' :meth:`component_index`, or computed here)."""
+        k = self.component_index(z) if component is None else component
         assert self._components is not None and k is not None
         return self._components[0][k]
 
