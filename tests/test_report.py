@@ -554,3 +554,34 @@ def test_random_stream_seeds_are_told_apart_by_their_order(runs, tmp_path):
     )
     labels = [r[0] for r in _md_table(markdown, "Methods compared")[1:]]
     assert labels == ["finetune (order=reach,drawer-close)", "finetune (order=drawer-close,reach)"]
+
+
+def test_window_means_matrix_averages_every_evaluation_of_each_window():
+    """The committed LEGION `quick` seeds: entry (i, j) of the window-means matrix is the
+    mean over seeds of task i's success at every evaluation made while task j trained, and
+    its forgetting column is eq. (2) on those entries; a multi-task run gets no such table."""
+    paths = [ROOT / "results" / "quick" / f"legion-seed{s}.json" for s in (0, 1, 2)]
+    multitask = ROOT / "results" / "quick" / "mt-mtsac-seed0.json"
+    markdown = render_markdown(
+        make_report([load_run(p) for p in [*paths, multitask]], ReportOptions(progress=False))
+    )
+    assert markdown.count("**Success matrix, window means**") == 1
+    rows = _md_table(markdown, "Success matrix, window means")
+    per_seed = []
+    for path in paths:
+        summary = json.loads(path.read_text())
+        tasks, delta = summary["stream"]["tasks"], summary["stream"]["steps_per_task"]
+        matrix = np.zeros((len(tasks), len(tasks)))
+        for j in range(len(tasks)):
+            window = [e for e in summary["evals"] if j * delta < e["step"] <= (j + 1) * delta]
+            assert len(window) == 8  # every 5,000 steps of a 40,000-step task
+            for i, task in enumerate(tasks):
+                matrix[i, j] = np.mean([e["success"][task] for e in window])
+        per_seed.append(matrix)
+    per_seed = np.array(per_seed)
+    mean = per_seed.mean(axis=0)
+    for i in range(3):
+        assert rows[1 + i][2:5] == [f"{v:.2f}" for v in mean[i]]
+    drops = per_seed[:, 0, 0] - per_seed[:, 0, 2]  # reach: during its own window − at the end
+    assert rows[1][5] == f"{drops.mean():.2f} ± {drops.std(ddof=1):.2f}"
+    assert "averaged over the last 8 evaluations" in markdown.split("window means**")[1]

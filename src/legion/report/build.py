@@ -18,7 +18,13 @@ from legion.report import plots
 from legion.report.reference import published_curve
 from legion.report.render import FigureItem, Report, Section, write_report
 from legion.report.runs import RunGroup, RunRecord, group_runs, load_runs
-from legion.report.tables import comparison_table, fewshot_table, matrix_metrics, matrix_table
+from legion.report.tables import (
+    comparison_table,
+    fewshot_table,
+    matrix_metrics,
+    matrix_table,
+    window_matrix_metrics,
+)
 
 __all__ = ["ReportOptions", "build_report", "make_report"]
 
@@ -152,6 +158,9 @@ def _group_section(index: int, group: RunGroup, options: ReportOptions) -> Secti
     matrices = Section("Success matrix (Table 1)")
     for loop in range(loops):
         matrices.tables.append(matrix_table(matrix_metrics(group, loop), loops=loops))
+    windows = window_matrix_metrics(group)
+    if windows is not None and windows.window > 1:
+        matrices.tables.append(matrix_table(windows))
     section.children.append(matrices)
     improvement = fewshot_table(group)
     if improvement is not None:

@@ -25,6 +25,7 @@ from legion.metrics import (
     loop_improvements,
     mean_forgetting,
     mean_forward_transfer,
+    success_matrix_from_evaluations,
     visit_curves,
 )
 from legion.report.runs import RunGroup, RunRecord
@@ -41,6 +42,7 @@ __all__ = [
     "matrix_table",
     "on_common_grid",
     "seed_curve",
+    "window_matrix_metrics",
 ]
 
 #: Bootstrap resamples for the seed summaries of the report (only mean and std are shown).
@@ -91,9 +93,11 @@ class MatrixMetrics:
     """The success matrix of one loop of a group, seeds aggregated.
 
     ``matrix`` is the per-entry mean over seeds (Table 1 prints the mean), ``matrix_std``
-    its standard deviation. ``forgetting``, ``forward_transfer`` (per task) and their
-    overall values are seed summaries of the per-seed metrics; they are ``None`` where
-    the matrix is not square in tasks or holds an NA entry.
+    its standard deviation; ``window`` is how many evaluations at the end of each task's
+    window every entry averages (1: Table 1's single end-of-task evaluation).
+    ``forgetting``, ``forward_transfer`` (per task) and their overall values are seed
+    summaries of the per-seed metrics; they are ``None`` where the matrix is not square in
+    tasks or holds an NA entry.
     """
 
     loop: int
@@ -107,14 +111,20 @@ class MatrixMetrics:
     mean_forgetting: SeedSummary | None
     forward_transfer: SeedSummary | None
     mean_forward_transfer: SeedSummary | None
+    window: int = 1
 
 
 def matrix_metrics(group: RunGroup, loop: int = 0) -> MatrixMetrics:
     """Seed-aggregated success matrix of ``loop`` (0-based) with its Table 1 metrics."""
     runs = [r for r in group.runs if loop < len(r.matrices)]
-    stack = np.stack([r.matrices[loop] for r in runs])
+    return _stacked_metrics(np.stack([r.matrices[loop] for r in runs]), runs[0], loop)
+
+
+def _stacked_metrics(
+    stack: np.ndarray, first: RunRecord, loop: int, window: int = 1
+) -> MatrixMetrics:
+    """Seed summaries of a stack of success matrices ``(n_seeds, n_tasks, n_columns)``."""
     entries = _aggregate(stack)
-    first = runs[0]
     metrics: dict[str, SeedSummary | None] = dict.fromkeys(("f", "mf", "ft", "mft"), None)
     if is_square(first) and np.isfinite(stack).all():
         metrics = {
@@ -131,7 +141,7 @@ def matrix_metrics(group: RunGroup, loop: int = 0) -> MatrixMetrics:
         loop=loop,
         tasks=first.tasks,
         columns=first.matrix_columns,
-        n_seeds=len(runs),
+        n_seeds=len(stack),
         matrix=np.asarray(entries.mean, dtype=float),
         matrix_std=np.asarray(entries.std, dtype=float),
         average_row=average_row,
@@ -139,7 +149,39 @@ def matrix_metrics(group: RunGroup, loop: int = 0) -> MatrixMetrics:
         mean_forgetting=metrics["mf"],
         forward_transfer=metrics["ft"],
         mean_forward_transfer=metrics["mft"],
+        window=window,
     )
+
+
+def _evaluations_per_window(run: RunRecord) -> int:
+    """The fewest evaluations inside any task's window ``(jΔ, (j+1)Δ]`` of a run."""
+    delta = run.steps_per_task
+    return min(
+        int(np.count_nonzero((run.eval_steps > j * delta) & (run.eval_steps <= (j + 1) * delta)))
+        for j in range(len(run.stream_tasks))
+    )
+
+
+def window_matrix_metrics(group: RunGroup) -> MatrixMetrics | None:
+    """The success matrix whose entry (i, j) is task i's mean success over all evaluations
+    made while task j trained, instead of the one evaluation at its end
+    (:func:`legion.metrics.success_matrix_from_evaluations` with the whole window), with the
+    same Table 1 metrics. Steadier than single end-of-task evaluations, which on a fixed
+    layout with deterministic actions are near 0 or 1. ``None`` unless every seed is a
+    one-loop lifelong run over its evaluated tasks."""
+    runs = group.runs
+    if any(r.mode != "lifelong" or r.loops != 1 or not is_square(r) for r in runs):
+        return None
+    window = min(_evaluations_per_window(r) for r in runs)
+    if window < 1:
+        return None
+    stack = np.stack(
+        [
+            success_matrix_from_evaluations(r.eval_steps, r.eval_success, r.steps_per_task, window)
+            for r in runs
+        ]
+    )
+    return _stacked_metrics(stack, runs[0], 0, window)
 
 
 def matrix_table(m: MatrixMetrics, loops: int = 1) -> Table:
@@ -162,11 +204,17 @@ def matrix_table(m: MatrixMetrics, loops: int = 1) -> Table:
     seeds = f"mean over {m.n_seeds} seeds" if m.n_seeds > 1 else "one seed"
     loop = f", loop {m.loop + 1}" if loops > 1 else ""
     columns = ", ".join(f"{j + 1} = {t}" for j, t in enumerate(m.columns))
+    if m.window > 1:
+        entries = (
+            f"Success of each task (rows) averaged over the last {m.window} evaluations made "
+            f"while task j trained (columns: {columns}), instead of the one at its end"
+        )
+    else:
+        entries = f"Success of each task (rows) after training on task j (columns: {columns})"
     note = (
-        f"Success of each task (rows) after training on task j (columns: {columns}); "
-        f"{seeds}. Forgetting F_i = P_i(after task i) − P_i(end), eq. (2), averaged over "
-        "tasks 1…N−1; forward transfer FT_i = mean of row i left of the diagonal, as in "
-        "Table 1, averaged over tasks 2…N; Average row: P after task j, eq. (1)."
+        f"{entries}; {seeds}. Forgetting F_i = P_i(after task i) − P_i(end), eq. (2), "
+        "averaged over tasks 1…N−1; forward transfer FT_i = mean of row i left of the "
+        "diagonal, as in Table 1, averaged over tasks 2…N; Average row: P after task j, eq. (1)."
     )
     if m.n_seeds > 1 and has_metrics:
         note += " Metric columns: mean ± sample standard deviation over seeds."
@@ -175,7 +223,8 @@ def matrix_table(m: MatrixMetrics, loops: int = 1) -> Table:
             " (No forgetting or forward transfer: the matrix is not square in tasks or has "
             "NA entries.)"
         )
-    return Table(title=f"Success matrix{loop}", header=header, rows=rows, note=note)
+    title = "Success matrix" + (", window means" if m.window > 1 else "") + loop
+    return Table(title=title, header=header, rows=rows, note=note)
 
 
 def on_common_grid(
