@@ -159,7 +159,7 @@ def _group_section(index: int, group: RunGroup, options: ReportOptions) -> Secti
     for loop in range(loops):
         matrices.tables.append(matrix_table(matrix_metrics(group, loop), loops=loops))
     windows = window_matrix_metrics(group)
-    if windows is not None and windows.window > 1:
+    if windows is not None:
         matrices.tables.append(matrix_table(windows))
     section.children.append(matrices)
     improvement = fewshot_table(group)

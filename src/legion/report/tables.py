@@ -168,12 +168,13 @@ def window_matrix_metrics(group: RunGroup) -> MatrixMetrics | None:
     (:func:`legion.metrics.success_matrix_from_evaluations` with the whole window), with the
     same Table 1 metrics. Steadier than single end-of-task evaluations, which on a fixed
     layout with deterministic actions are near 0 or 1. ``None`` unless every seed is a
-    one-loop lifelong run over its evaluated tasks."""
+    one-loop lifelong run over its evaluated tasks with more than one evaluation per
+    window (with one, it is :func:`matrix_metrics`' matrix)."""
     runs = group.runs
     if any(r.mode != "lifelong" or r.loops != 1 or not is_square(r) for r in runs):
         return None
     window = min(_evaluations_per_window(r) for r in runs)
-    if window < 1:
+    if window <= 1:
         return None
     stack = np.stack(
         [
