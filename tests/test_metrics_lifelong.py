@@ -18,6 +18,7 @@ from legion.metrics import (
     mean_forward_transfer_printed,
     read_success_matrix,
     success_matrix_from_evaluations,
+    task_windows,
     zero_shot_success,
 )
 
@@ -213,6 +214,16 @@ def test_success_matrix_validation():
 def test_success_matrix_is_read_only(table1):
     with pytest.raises(ValueError):
         table1.values[0, 0] = 0.5
+
+
+def test_task_windows_are_left_open_right_closed_intervals():
+    steps = np.array([0, 50, 100, 101, 200, 250, 400])
+    windows = task_windows(steps, 100, 4)
+    # (0, 100], (100, 200], (200, 300], (300, 400]: step 0 is in none, step 100 in the first.
+    assert [w.tolist() for w in windows] == [[1, 2], [3, 4], [5], [6]]
+    assert task_windows(steps, 100, 0) == []
+    with pytest.raises(LegionError, match="task_steps"):
+        task_windows(steps, 0, 2)
 
 
 def test_success_matrix_from_evaluations():

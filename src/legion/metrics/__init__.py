@@ -61,6 +61,7 @@ if TYPE_CHECKING:
         mean_forward_transfer,
         mean_forward_transfer_printed,
         success_matrix_from_evaluations,
+        task_windows,
         zero_shot_success,
     )
 
@@ -94,6 +95,7 @@ _EXPORTS = {
     "mean_forward_transfer": "lifelong",
     "mean_forward_transfer_printed": "lifelong",
     "success_matrix_from_evaluations": "lifelong",
+    "task_windows": "lifelong",
     "zero_shot_success": "lifelong",
 }
 
@@ -124,6 +126,7 @@ __all__ = [
     "success_auc",
     "success_integral",
     "success_matrix_from_evaluations",
+    "task_windows",
     "visit_curves",
     "write_success_matrix",
     "zero_shot_success",

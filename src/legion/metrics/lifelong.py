@@ -248,6 +248,21 @@ def zero_shot_success(success: SuccessMatrix | ArrayLike) -> FloatArray:
     return per_task
 
 
+def task_windows(steps: ArrayLike, task_steps: float, n_tasks: int) -> list[np.ndarray]:
+    """Indices of the evaluations made while each task trained.
+
+    Task ``j`` (0-based) of a stream is trained during global steps ``(jΔ, (j+1)Δ]`` with
+    ``Δ = task_steps``; entry ``j`` of the result holds the (sorted) indices into ``steps``
+    that fall in that interval, possibly none.
+    """
+    step_array = check_steps(steps)
+    delta = check_positive(task_steps, "task_steps")
+    return [
+        np.flatnonzero((step_array > task * delta) & (step_array <= (task + 1) * delta))
+        for task in range(n_tasks)
+    ]
+
+
 def success_matrix_from_evaluations(
     steps: ArrayLike, success: ArrayLike, task_steps: float, window: int = 1
 ) -> FloatArray:
@@ -255,11 +270,11 @@ def success_matrix_from_evaluations(
 
     ``steps`` (``n_evals``,) are the global steps at which all tasks were evaluated and
     ``success`` (``..., n_evals, N``) the success of each task there, tasks in stream order.
-    Task ``j`` (0-based) is trained during steps ``(jΔ, (j+1)Δ]`` with ``Δ = task_steps``;
-    column ``j`` of the result is the mean of the last ``window`` evaluations of that
-    interval (``window=1``: the evaluation at the end of task ``j``, as in Table 1; Continual
-    World averages the last few). Returns an array ``(..., N, N)``; wrap a single one with
-    :meth:`SuccessMatrix.from_array` to attach task names.
+    Column ``j`` of the result is the mean of the last ``window`` evaluations made while
+    task ``j`` trained (:func:`task_windows`); ``window=1`` is the evaluation at the end of
+    task ``j``, as in Table 1 (Continual World averages the last few). Returns an array
+    ``(..., N, N)``; wrap a single one with :meth:`SuccessMatrix.from_array` to attach task
+    names.
     """
     step_array = check_steps(steps)
     values = as_float_array(success, "success")
@@ -271,10 +286,8 @@ def success_matrix_from_evaluations(
     check_range(values, "success")
     delta = check_positive(task_steps, "task_steps")
     window = check_window(window)
-    n_tasks = values.shape[-1]
     columns = []
-    for task in range(n_tasks):
-        inside = np.flatnonzero((step_array > task * delta) & (step_array <= (task + 1) * delta))
+    for task, inside in enumerate(task_windows(step_array, delta, values.shape[-1])):
         if inside.size < window:
             raise LegionError(
                 f"success: {inside.size} evaluation(s) during task {task + 1} "

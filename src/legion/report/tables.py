@@ -26,6 +26,7 @@ from legion.metrics import (
     mean_forgetting,
     mean_forward_transfer,
     success_matrix_from_evaluations,
+    task_windows,
     visit_curves,
 )
 from legion.report.runs import RunGroup, RunRecord
@@ -154,12 +155,9 @@ def _stacked_metrics(
 
 
 def _evaluations_per_window(run: RunRecord) -> int:
-    """The fewest evaluations inside any task's window ``(jΔ, (j+1)Δ]`` of a run."""
-    delta = run.steps_per_task
-    return min(
-        int(np.count_nonzero((run.eval_steps > j * delta) & (run.eval_steps <= (j + 1) * delta)))
-        for j in range(len(run.stream_tasks))
-    )
+    """The fewest evaluations made while any one task of a run trained."""
+    windows = task_windows(run.eval_steps, run.steps_per_task, len(run.stream_tasks))
+    return min(w.size for w in windows)
 
 
 def window_matrix_metrics(group: RunGroup) -> MatrixMetrics | None:
