@@ -3,6 +3,7 @@
 import json
 import shutil
 import signal
+import time
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +12,7 @@ import torch
 
 from legion.agents.method import METHODS, Method
 from legion.errors import LegionError
+from legion.train.checkpoint import latest_checkpoint, load_checkpoint
 from legion.train.config import resolve_config
 from legion.train.lifelong import Learner, NonFiniteError
 from runtools import kill_after_checkpoint, legion, read_csv
@@ -157,6 +159,41 @@ def test_nan_loss_stops_the_run_naming_step_task_and_tensor(tmp_path, monkeypatc
     assert "step-000000000600" in msg  # the last good checkpoint, named and intact
     latest = (tmp_path / "r" / "checkpoints" / "LATEST").read_text().strip()
     assert latest == "step-000000000600"
+
+
+class Crash(Exception):
+    pass
+
+
+def test_training_time_excludes_evaluation_and_survives_a_mid_task_resume(tmp_path, monkeypatch):
+    out = tmp_path / "r"
+    learner = Learner(tiny(), out)
+    checkpoint = Learner.checkpoint
+
+    def crash_after_300(self):
+        path = checkpoint(self)
+        if self.pos.global_step == 300:  # mid-way through the first task
+            raise Crash
+        return path
+
+    monkeypatch.setattr(Learner, "checkpoint", crash_after_300)
+    t0 = time.perf_counter()
+    with pytest.raises(Crash):
+        learner.train()
+    before = time.perf_counter() - t0
+    _, state, _ = load_checkpoint(latest_checkpoint(out))
+    # the time of the visit under way is in the checkpoint; evaluations are counted apart
+    assert 0 < state["train_seconds"]
+    assert state["eval_seconds"] > 0
+    assert state["train_seconds"] + state["eval_seconds"] <= before
+    monkeypatch.setattr(Learner, "checkpoint", checkpoint)
+    resumed = Learner(tiny(), out, resume=True)
+    t0 = time.perf_counter()
+    summary = resumed.train()
+    after = time.perf_counter() - t0
+    assert summary["train_seconds"] > state["train_seconds"]
+    total = summary["train_seconds"] + summary["eval_seconds"]
+    assert total <= state["train_seconds"] + state["eval_seconds"] + after
 
 
 def test_unknown_preset_and_key():

@@ -103,6 +103,7 @@ class Learner:
         self.n_stats = 0
         self.train_seconds = 0.0
         self.eval_seconds = 0.0
+        self._clock: tuple[float, float] | None = None
         self._batch = Batch.allocate(cfg.sac.batch_size, self.obs_dim, ACTION_DIM)
         self._tbatch = self._batch.to_torch(self.device)
         self.evaluator = Evaluator(
@@ -264,7 +265,7 @@ class Learner:
         checkpoint_due = False
         tid = np.array([visit.index])
         t_last, s_last = time.perf_counter(), self.pos.global_step
-        t_visit = time.perf_counter()
+        self._start_clock()
         while self.pos.step < cfg.steps_per_task:
             if self.pos.step < cfg.warmup_steps:
                 action = self.rng.uniform(-1.0, 1.0, ACTION_DIM).astype(np.float32)
@@ -302,9 +303,25 @@ class Learner:
                 obs, _ = env.reset()
             if g % 100 == 0:
                 t_last, s_last = self._show_progress(bar, visit, t_last, s_last)
-        self.train_seconds += time.perf_counter() - t_visit
         env.close()
         self._end_visit(bar, visit)
+        self._stop_clock()
+
+    def _start_clock(self) -> None:
+        """Training time runs from here (a visit starts or resumes) to :meth:`_stop_clock`."""
+        self._clock = (time.perf_counter(), self.eval_seconds)
+
+    def _training_seconds(self) -> float:
+        """Wall time spent training so far, the visit under way included: the time of the
+        visits less the evaluations made in them, which ``eval_seconds`` counts."""
+        if self._clock is None:
+            return self.train_seconds
+        t0, evals0 = self._clock
+        return self.train_seconds + (time.perf_counter() - t0) - (self.eval_seconds - evals0)
+
+    def _stop_clock(self) -> None:
+        self.train_seconds = self._training_seconds()
+        self._clock = None
 
     def _start_visit(self, visit: TaskVisit) -> None:
         """A visit begins: the method's switches and ``on_task_start``."""
@@ -417,7 +434,7 @@ class Learner:
             "update_debt": self.update_debt,
             "n_updates": self.n_updates,
             "stat_steps": self.stat_steps[: self.n_stats].tolist(),
-            "train_seconds": self.train_seconds,
+            "train_seconds": self._training_seconds(),
             "eval_seconds": self.eval_seconds,
             "run": self.run.state(),
         }

@@ -84,7 +84,7 @@ class MultitaskLearner(Learner):
         ep_return, ep_success, ep_len = np.zeros(n), np.zeros(n, bool), np.zeros(n, np.int64)
         checkpoint_due = False
         t_last, s_last = time.perf_counter(), self.pos.global_step
-        t_visit = time.perf_counter()
+        self._start_clock()
         while self.pos.step < cfg.steps_per_task:
             actions = self._round_actions(obs, tids)
             done = np.zeros(n, bool)
@@ -122,10 +122,10 @@ class MultitaskLearner(Learner):
                 obs[i] = envs[i].reset()[0]
             if g // 100 != (g - n) // 100:
                 t_last, s_last = self._show_progress(bar, visit, t_last, s_last)
-        self.train_seconds += time.perf_counter() - t_visit
         for env in envs:
             env.close()
         self._end_visit(bar, visit)
+        self._stop_clock()
 
     def _round_actions(self, obs: np.ndarray, tids: np.ndarray) -> np.ndarray:
         """One action per environment: uniform during the warm-up, else one batched call."""
