@@ -183,7 +183,7 @@ def test_training_time_excludes_evaluation_and_survives_a_mid_task_resume(tmp_pa
     before = time.perf_counter() - t0
     _, state, _ = load_checkpoint(latest_checkpoint(out))
     # the time of the visit under way is in the checkpoint; evaluations are counted apart
-    assert 0 < state["train_seconds"]
+    assert state["train_seconds"] > 0
     assert state["eval_seconds"] > 0
     assert state["train_seconds"] + state["eval_seconds"] <= before
     monkeypatch.setattr(Learner, "checkpoint", checkpoint)
