@@ -10,6 +10,8 @@ import torch
 from legion.agents import METHODS
 from legion.agents.baselines import PackNet
 from legion.replay import Reservoir as ReservoirBuffer
+from legion.report.build import build_report
+from legion.report.runs import group_runs, load_runs
 from legion.train.config import resolve_config
 from legion.train.lifelong import Learner
 from legion.train.rundir import CSV_FILES
@@ -168,3 +170,14 @@ def test_cli_lists_every_baseline(capsys):
     helped = capsys.readouterr().out
     for agent in AGENTS:
         assert f"  {agent} " in listed and f"  {agent} " in helped
+
+
+def test_the_report_compares_every_baselines_run_folder(runs, tmp_path):
+    folders = [runs(agent)[0] for agent in AGENTS]
+    groups = group_runs(load_runs(folders))
+    assert [g.label for g in groups] == AGENTS
+    build_report(folders, tmp_path / "report")
+    text = (tmp_path / "report" / "report.md").read_text()
+    compared = [line.split(" | ")[0].lstrip("| ") for line in text.splitlines()]
+    for agent in AGENTS:
+        assert agent in compared, agent

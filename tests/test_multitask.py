@@ -12,6 +12,8 @@ from legion.agents.multitask import CARENetwork, FiLMNetwork
 from legion.agents.sac import SAC, SACConfig
 from legion.cli import main
 from legion.errors import LegionError
+from legion.report.build import build_report
+from legion.report.runs import group_runs, load_runs
 from legion.train.config import resolve_config
 from legion.train.lifelong import make_learner
 from legion.train.multitask import ALL_TASKS, MultitaskLearner
@@ -298,3 +300,18 @@ def test_cli_help_lists_multitask_agents(capsys):
     tail = helped.split("multi-task (all tasks at once")[1]
     for agent in AGENTS:
         assert f"  {agent} " in tail
+
+
+def test_the_report_compares_every_multitask_run_folder(runs, tmp_path):
+    folders = [runs(agent)[0] for agent in AGENTS]
+    records = load_runs(folders)
+    assert all(r.mode == "multitask" for r in records)
+    labels = [g.label for g in group_runs(records)]
+    assert len(labels) == len(AGENTS) and all(a in label for a, label in zip(AGENTS, labels))
+    build_report(folders, tmp_path / "report")
+    text = (tmp_path / "report" / "report.md").read_text()
+    compared = [line.split(" | ")[0].lstrip("| ") for line in text.splitlines()]
+    for label in labels:
+        assert label in compared, label
+    # LEGION's 400 steps end before its first refit: a knowledge record without one
+    assert "No refit of the knowledge space" in text

@@ -66,19 +66,22 @@ def _figure(
 def _knowledge_sections(index: int, group: RunGroup, options: ReportOptions) -> list[Section]:
     """t-SNE snapshots (first seed with a knowledge record) and component count (every seed
     with one)."""
-    recorded = [r for r in group.runs if r.knowledge_dir is not None]
+    folders = [r for r in group.runs if r.knowledge_dir is not None]
+    recorded = [r for r in folders if r.knowledge_dir and kn.has_refits(r.knowledge_dir)]
     if not recorded:
-        if group.agent == "legion":
-            return [
-                Section(
-                    "Knowledge space",
-                    [
-                        "No knowledge record: these runs were given as summaries; the t-SNE "
-                        "snapshots and the component count need the run folders."
-                    ],
-                )
-            ]
-        return []
+        if folders:
+            why = (
+                "No refit of the knowledge space: the runs ended before their first refit "
+                "(`legion.first_fit_step`)."
+            )
+        elif group.agent == "legion":
+            why = (
+                "No knowledge record: these runs were given as summaries; the t-SNE "
+                "snapshots and the component count need the run folders."
+            )
+        else:
+            return []
+        return [Section("Knowledge space", [why])]
     sections = []
     run = recorded[0]
     assert run.knowledge_dir is not None

@@ -26,6 +26,7 @@ __all__ = [
     "component_history",
     "embed_snapshots",
     "end_of_visit_refits",
+    "has_refits",
     "load_snapshot",
     "select_visits",
     "tsne_2d",
@@ -64,6 +65,12 @@ def _read_json(path: Path) -> dict:
     if not isinstance(data, dict):
         raise LegionError(f"{path}: expected a JSON object")
     return data
+
+
+def has_refits(knowledge_dir: Path) -> bool:
+    """Whether the knowledge record holds a refit (a run that ended before its first refit,
+    e.g. before ``legion.first_fit_step``, has a record without one)."""
+    return any(knowledge_dir.glob("refit-*.json"))
 
 
 def end_of_visit_refits(knowledge_dir: Path) -> list[dict]:
