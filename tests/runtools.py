@@ -53,3 +53,9 @@ def kill_after_checkpoint(args: list[str], out: Path, checkpoint: str, timeout: 
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert proc.returncode == -signal.SIGKILL, proc.returncode
+
+
+def report_rows(report_dir: Path) -> list[str]:
+    """The first cell of every table row of a report's ``report.md`` (method labels, ...)."""
+    text = (report_dir / "report.md").read_text()
+    return [line.split(" | ")[0].lstrip("| ") for line in text.splitlines()]

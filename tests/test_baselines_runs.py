@@ -15,7 +15,7 @@ from legion.report.runs import group_runs, load_runs
 from legion.train.config import resolve_config
 from legion.train.lifelong import Learner
 from legion.train.rundir import CSV_FILES
-from runtools import assert_same_curves, legion, read_csv
+from runtools import assert_same_curves, legion, read_csv, report_rows
 
 AGENTS = ["finetune", "l2", "ewc", "packnet", "agem", "reservoir", "perfect-memory"]
 
@@ -177,7 +177,6 @@ def test_the_report_compares_every_baselines_run_folder(runs, tmp_path):
     groups = group_runs(load_runs(folders))
     assert [g.label for g in groups] == AGENTS
     build_report(folders, tmp_path / "report")
-    text = (tmp_path / "report" / "report.md").read_text()
-    compared = [line.split(" | ")[0].lstrip("| ") for line in text.splitlines()]
+    compared = report_rows(tmp_path / "report")
     for agent in AGENTS:
         assert agent in compared, agent

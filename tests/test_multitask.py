@@ -17,7 +17,7 @@ from legion.report.runs import group_runs, load_runs
 from legion.train.config import resolve_config
 from legion.train.lifelong import make_learner
 from legion.train.multitask import ALL_TASKS, MultitaskLearner
-from runtools import assert_same_curves, legion, read_csv
+from runtools import assert_same_curves, legion, read_csv, report_rows
 
 OBS, N_TASKS, EMB, ACT = 5, 3, 8, 4
 AGENTS = ["mtsac", "film", "care", "legion"]
@@ -309,9 +309,8 @@ def test_the_report_compares_every_multitask_run_folder(runs, tmp_path):
     labels = [g.label for g in group_runs(records)]
     assert len(labels) == len(AGENTS) and all(a in label for a, label in zip(AGENTS, labels))
     build_report(folders, tmp_path / "report")
-    text = (tmp_path / "report" / "report.md").read_text()
-    compared = [line.split(" | ")[0].lstrip("| ") for line in text.splitlines()]
+    compared = report_rows(tmp_path / "report")
     for label in labels:
         assert label in compared, label
     # LEGION's 400 steps end before its first refit: a knowledge record without one
-    assert "No refit of the knowledge space" in text
+    assert "No refit of the knowledge space" in (tmp_path / "report" / "report.md").read_text()

@@ -67,17 +67,21 @@ def _read_json(path: Path) -> dict:
     return data
 
 
+#: The refit files of a knowledge record (``refit-<step>.json``).
+REFIT_FILES = "refit-*.json"
+
+
 def has_refits(knowledge_dir: Path) -> bool:
     """Whether the knowledge record holds a refit (a run that ended before its first refit,
     e.g. before ``legion.first_fit_step``, has a record without one)."""
-    return any(knowledge_dir.glob("refit-*.json"))
+    return any(knowledge_dir.glob(REFIT_FILES))
 
 
 def end_of_visit_refits(knowledge_dir: Path) -> list[dict]:
     """The last refit of every task visit, in stream order: dicts with ``step``, ``visit``,
     ``loop``, ``task`` and ``latents`` (the path of its latents file)."""
     last: dict[int, dict] = {}
-    for path in sorted(knowledge_dir.glob("refit-*.json")):
+    for path in sorted(knowledge_dir.glob(REFIT_FILES)):
         data = _read_json(path)
         for key in ("step", "visit", "loop", "task"):
             if key not in data:
