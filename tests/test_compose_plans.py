@@ -68,6 +68,8 @@ def test_explicit_orders_are_checked():
         CLEAN.ordered(["pushh", *ids[1:]])
     with pytest.raises(LegionError, match="unknown order"):
         CLEAN.ordered("backwards")
+    with pytest.raises(LegionError, match=r"unknown order 'randm' \(closest: random\)"):
+        CLEAN.ordered(["randm"])  # the CLI's --order randm
 
 
 def test_strict_plan_refuses_reordering():
@@ -154,6 +156,33 @@ def test_paraphrases_reach_the_right_plan(command, plan):
     m = LIBRARY.match(command)
     assert m.plan.name == plan and not m.exact
     assert m.similarity >= MATCH_THRESHOLD
+
+
+@pytest.mark.parametrize(
+    "command, first, absent",
+    [
+        ("run a bath", "turn-on-the-water", "shut-everything"),
+        ("lock up the house", "shut-everything", "press-the-button"),
+    ],
+)
+def test_unknown_commands_list_the_three_closest_plans_best_first(tmp_path, command, first, absent):
+    path = tmp_path / "plans.yaml"
+    path.write_text(
+        "shut-everything:\n  scene: table\n"
+        "  phrases: [shut everything, close the drawer and the window]\n"
+        "  subtasks: [window-close, drawer-close]\n"
+        "press-the-button:\n  scene: table\n  phrases: [press the button]\n"
+        "  subtasks: [button-press-topdown]\n"
+        "turn-on-the-water:\n  scene: table\n  phrases: [turn on the water, open the tap]\n"
+        "  subtasks: [faucet-open]\n"
+    )
+    library = load_plans(path)
+    assert len(library.plans) == 5
+    with pytest.raises(LegionError, match="no plan matches") as err:
+        library.match(command)
+    listing = str(err.value).split("closest plans: ", 1)[1]
+    assert listing.startswith(first) and listing.count("similarity") == 3
+    assert absent not in listing
 
 
 @pytest.mark.parametrize("command", ["open the door", "fly to the moon", "wash the dishes"])

@@ -1,11 +1,13 @@
 """Scenes as data: parsing, the generated MJCF, and the physics sanity checks."""
 
+import json
 import xml.etree.ElementTree as ET
 
 import mujoco
 import numpy as np
 import pytest
 
+from legion.compose import physics
 from legion.compose.physics import check_scene
 from legion.compose.scenes import (
     OBJECT_KINDS,
@@ -29,6 +31,7 @@ def test_every_builtin_scene_compiles_and_passes_its_physics_checks(name):
     report = check_scene(scene)
     assert report.ok, report.problems
     assert report.layouts >= 5  # nominal, two corners, seeded draws
+    assert report.states[0] == "start"
 
 
 def test_table_scene_has_the_six_objects_and_its_start_states():
@@ -103,6 +106,38 @@ bad:
     assert "moved" in text, "the puck inside the button box does not stay put"
 
 
+def test_physics_checks_cover_every_start_state_of_a_subtask():
+    assert [label for label, _ in physics.start_states(get_scene("table"))] == [
+        "start",
+        "drawer open",
+        "window closed",
+    ]
+    # The closed drawer leaves room for the puck; the drawer open for drawer-close hits it.
+    scene = parse_scenes(
+        "s:\n  objects:\n    drawer: {pos: [0.0, 0.9, 0.0]}\n    puck: {pos: [0.0, 0.72, 0.02]}\n"
+    )["s"]
+    report = check_scene(scene)
+    assert report.states == ["start", "drawer open"]
+    assert report.problems and all("drawer open" in p for p in report.problems)
+    assert any("drawer and puck interpenetrate" in p for p in report.problems)
+
+
+def test_a_scene_edited_only_in_its_jitter_is_checked_again(tmp_path, monkeypatch):
+    monkeypatch.setenv("LEGION_CACHE", str(tmp_path))
+    calls = []
+    real = physics.check_scene
+    monkeypatch.setattr(physics, "check_scene", lambda s: calls.append(s.name) or real(s))
+    text = "s:\n  objects:\n    puck: {{pos: [0.0, 0.6, 0.02], jitter: [{j}, {j}, 0.0]}}\n"
+    still, jittered = (parse_scenes(text.format(j=j))["s"] for j in (0.0, 0.02))
+    assert still.model_xml() == jittered.model_xml(), "jitter is not part of the model"
+    still.model_path()
+    still.model_path()
+    assert calls == ["s"], "a passing check is remembered"
+    jittered.model_path()
+    assert calls == ["s", "s"], "the same model with another jitter is checked again"
+    assert len(list((tmp_path / "scenes").glob("*.checked"))) == 2
+
+
 @pytest.mark.parametrize(
     "text, message",
     [
@@ -132,3 +167,14 @@ def test_every_object_kind_builds_alone():
         scene = parse_scenes(f"solo:\n  objects:\n    {kind}: {{pos: [0.0, 0.8, 0.0]}}\n")["solo"]
         model, _ = scene.compile(checked=False)
         assert model.nbody > 30, kind
+
+
+def test_cli_check_scenes_reports_layouts_and_start_states(capsys):
+    from legion.cli import main
+
+    assert main(["compose", "--check-scenes", "--format", "json"]) == 0
+    reports = {r["scene"]: r for r in json.loads(capsys.readouterr().out)}
+    assert set(reports) == set(builtin_scenes())
+    table = reports["table"]
+    assert table["problems"] == [] and table["layouts"] == 6
+    assert table["states"] == ["start", "drawer open", "window closed"]

@@ -67,10 +67,13 @@ def test_task_env_builds_scene_tasks_and_seeds_their_layouts():
     assert obs.shape == (12,) and obs.dtype == np.float32
 
 
-@pytest.mark.parametrize("task", TABLE_TASKS)
-def test_expert_solves_table_subtask_from_its_own_reset(task):
-    env = TaskEnv(f"table/{task}", catalogue=CATALOGUE, obs_layout="full39", seed=0)
-    policy = expert_policy(task)
+@pytest.mark.parametrize(
+    "name", [f"table/{t}" for t in TABLE_TASKS] + [f"coffee/{t}" for t in COFFEE_TASKS]
+)
+def test_expert_solves_scene_subtask_from_its_own_reset(name):
+    """Meta-World's scripted expert, unmodified, on 10 seeded layouts of the scene."""
+    env = TaskEnv(name, catalogue=CATALOGUE, obs_layout="full39", seed=0)
+    policy = expert_policy(name.split("/")[1])
     wins = []
     for _ in range(10):
         obs, _ = env.reset()
@@ -78,21 +81,7 @@ def test_expert_solves_table_subtask_from_its_own_reset(task):
         while not (truncated or info.get("success")):
             obs, _, _, truncated, info = env.step(policy.get_action(obs))
         wins.append(info["episode_success"])
-    assert sum(wins) >= 8, (task, wins)
-
-
-@pytest.mark.parametrize("task", COFFEE_TASKS)
-def test_expert_solves_coffee_subtask_from_its_own_reset(task):
-    env = TaskEnv(f"coffee/{task}", catalogue=CATALOGUE, obs_layout="full39", seed=0)
-    policy = expert_policy(task)
-    wins = []
-    for _ in range(5):
-        obs, _ = env.reset()
-        info, truncated = {}, False
-        while not (truncated or info.get("success")):
-            obs, _, _, truncated, info = env.step(policy.get_action(obs))
-        wins.append(info["episode_success"])
-    assert sum(wins) >= 4, (task, wins)
+    assert sum(wins) >= 8, (name, wins)
 
 
 #: Where the hand starts, relative to the task's main object, in the observation test.

@@ -181,3 +181,24 @@ def test_a_repetition_is_the_single_command_at_its_seed(tmp_path, capsys):
     assert [(s["task"], s["success"], s["steps"]) for s in many["subtasks"]] == [
         (s["task"], s["success"], s["steps"]) for s in one["subtasks"]
     ]
+
+
+def test_a_fine_tuned_sac_of_the_same_stream_executes_the_command(tmp_path, capsys):
+    """The measurement's baseline: fine-tuning trained on the scene stream, then composed
+    (no language input, no knowledge space: the record says so)."""
+    run = tmp_path / "finetune"
+    tiny = [a for a in TINY if not a.startswith("legion.")]
+    assert (
+        main(["train", "--preset", "table-stream", "--agent", "finetune", "--out", str(run), *tiny])
+        == 0
+    )
+    out = tmp_path / "compose"
+    args = ["compose", "clean the table", "--policy", str(run), "--order", "random"]
+    main([*args, "--max-steps", "20", "--no-timeline", "--out", str(out), "--format", "json"])
+    capsys.readouterr()
+    record = json.loads((out / "record.json").read_text())
+    assert record["policy"].startswith(f"{run} (finetune at step 600")
+    assert [s["task"] for s in record["subtasks"]] == [
+        f"table/{s.task}" for s in CLEAN.ordered("random", seed=0)
+    ]
+    assert all(s["knowledge_component"] is None and s["steps"] <= 20 for s in record["subtasks"])

@@ -363,11 +363,18 @@ def _check_scenes(args: argparse.Namespace, scenes) -> int:
 
     reports = [check_scene(scene) for scene in scenes.values()]
     if args.format == "json":
-        out = [{"scene": r.scene, "layouts": r.layouts, "problems": r.problems} for r in reports]
+        out = [
+            {"scene": r.scene, "layouts": r.layouts, "states": r.states, "problems": r.problems}
+            for r in reports
+        ]
         print(json.dumps(out, indent=2))
     else:
         for r in reports:
-            print(f"{r.scene}: {'ok' if r.ok else 'FAILED'} ({r.layouts} layouts)")
+            print(
+                f"{r.scene}: {'ok' if r.ok else 'FAILED'} ({r.layouts} layouts in "
+                f"{len(r.states)} start state{'s' if len(r.states) != 1 else ''}: "
+                f"{'; '.join(r.states)})"
+            )
             for problem in r.problems:
                 print(f"  {problem}")
     return 0 if all(r.ok for r in reports) else 1

@@ -1,8 +1,9 @@
 """Physics sanity checks of a generated scene: no initial interpenetration, stable at rest.
 
-:func:`check_scene` places the scene in its start state at several layouts (the nominal
-one, the corners of the jitter box and seeded draws), with the hand at its home pose, and
-reports
+:func:`check_scene` places the scene at several layouts (the nominal one, the corners of
+the jitter box and seeded draws) in every state an episode starts in (the command's start
+state and each subtask's own start state, e.g. the drawer open for drawer-close), with the
+hand at its home pose, and reports
 
 * contacts that penetrate more than :data:`PENETRATION` between different objects (or an
   object and the arm), or more than :data:`TABLE_PENETRATION` between an object and the
@@ -15,12 +16,17 @@ reports
 
 Every generated scene is checked once (:func:`ensure_checked`, called by
 :meth:`~legion.compose.scenes.Scene.model_path`); a passing check leaves a marker next to
-the cached model, so other processes skip it.
+the cached model, so other processes skip it. The marker's name carries a digest of the
+whole scene spec (positions, jitter, states, goals) and of the checks' limits
+(:func:`check_key`): a scene edited only in its jitter, or checks made stricter, are
+checked again.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import json
 from dataclasses import dataclass, field
 from types import SimpleNamespace
 
@@ -36,12 +42,17 @@ DRIFT = 0.005
 JOINT_DRIFT = 0.01
 #: Seeded layouts checked besides the nominal one and the jitter box's corners.
 CHECK_SEEDS = (0, 1, 2)
+#: Raised whenever what :func:`check_scene` checks changes (old markers then do not count).
+CHECKS_VERSION = 2
 
 
 @dataclass
 class PhysicsReport:
     scene: str
     layouts: int = 0
+    """Layouts checked (each in every start state)."""
+    states: list[str] = field(default_factory=list)
+    """Labels of the start states checked (:func:`start_states`)."""
     problems: list[str] = field(default_factory=list)
 
     @property
@@ -102,6 +113,34 @@ def _layouts(scene) -> list[tuple[str, np.ndarray]]:
     return out
 
 
+def start_states(scene) -> list[tuple[str, dict[str, str]]]:
+    """Every state an episode in ``scene`` starts in, labelled: the command's start state
+    (``"start"``), then each distinct state a subtask starts its own episodes in, as
+    ``{kind: state}`` over every object (e.g. ``"drawer open"`` for drawer-close)."""
+    from legion.compose.subtasks import get_subtask, scene_subtasks
+
+    base = {o.kind: o.start_state for o in scene.objects if o.start_state is not None}
+    out = [("start", base)]
+    for task in scene_subtasks(scene):
+        changed = {k: v for k, v in (get_subtask(task).start or {}).items() if base.get(k) != v}
+        states = {**base, **changed}
+        if changed and all(states != s for _, s in out):
+            out.append((", ".join(f"{k} {v}" for k, v in changed.items()), states))
+    return out
+
+
+def check_key(scene) -> str:
+    """Digest of what a passing check vouches for: the scene spec and the checks' limits."""
+    limits = [PENETRATION, TABLE_PENETRATION, BOX_OVERLAP, SETTLE_SECONDS, DRIFT, JOINT_DRIFT]
+    what = {
+        "scene": scene.to_dict(),
+        "limits": limits,
+        "seeds": list(CHECK_SEEDS),
+        "version": CHECKS_VERSION,
+    }
+    return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:12]
+
+
 def check_scene(scene) -> PhysicsReport:
     """Run every check on ``scene`` (see the module docstring)."""
     import mujoco
@@ -126,12 +165,20 @@ def check_scene(scene) -> PhysicsReport:
         if owner.get(_top_body(model, int(model.jnt_bodyid[j]))) not in ("arm",)
     ]
     steps = int(round(SETTLE_SECONDS / model.opt.timestep))
-    for label, layout in _layouts(scene):
-        report.layouts += 1
-        where = f"scene {scene.name!r} ({label} layout)"
+    layouts = _layouts(scene)
+    report.layouts = len(layouts)
+    cases = []
+    for state, states in start_states(scene):
+        report.states.append(state)
+        for label, layout in layouts:
+            cases.append(
+                (f"{label} layout" + ("" if state == "start" else f", {state}"), layout, states)
+            )
+    for label, layout, states in cases:
+        where = f"scene {scene.name!r} ({label})"
         mujoco.mj_resetData(model, data)
         home_hand(model, data, np.asarray(scene.home))
-        scene.place(model, data, layout)
+        scene.place(model, data, layout, states)
         mujoco.mj_forward(model, data)
         worst: dict[tuple[str, str, str], float] = {}
         for i in range(data.ncon):
@@ -199,8 +246,9 @@ def check_scene(scene) -> PhysicsReport:
 
 
 def ensure_checked(scene, model_path) -> None:
-    """Check ``scene`` unless its model file already passed; raise on problems."""
-    marker = model_path.with_suffix(".checked")
+    """Check ``scene`` unless the same spec of it already passed with this model file
+    (a marker named by :func:`check_key`); raise on problems."""
+    marker = model_path.with_suffix(f".{check_key(scene)}.checked")
     if marker.exists():
         return
     report = check_scene(scene)
@@ -209,4 +257,6 @@ def ensure_checked(scene, model_path) -> None:
             f"scene {scene.name!r} fails its physics checks: " + "; ".join(report.problems)
         )
     with contextlib.suppress(OSError):
-        marker.write_text(f"{report.layouts} layouts passed\n", "utf-8")
+        marker.write_text(
+            f"{report.layouts} layouts in {len(report.states)} start states passed\n", "utf-8"
+        )

@@ -88,6 +88,14 @@ class Plan:
                 "list of step ids"
             )
         unknown = [i for i in order if i not in steps]
+        if unknown and len(order) == 1:
+            hint = closest(order[0], [*ORDER_MODES, *steps])
+            raise LegionError(
+                f"unknown order {order[0]!r}"
+                + (f" (closest: {', '.join(hint)})" if hint else "")
+                + f": use {', '.join(ORDER_MODES)} or a comma-separated list of the step "
+                f"ids of plan {self.name!r} ({', '.join(steps)})"
+            )
         if unknown:
             hint = closest(unknown[0], steps)
             raise LegionError(

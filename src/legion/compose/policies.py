@@ -7,8 +7,10 @@ A policy for long-horizon commands implements :class:`SubtaskPolicy`:
 * ``uses_language`` — whether it reads the subtask's instruction embedding (the executor
   embeds instructions only for policies that do);
 * ``begin(subtask, obs)`` — called once when a subtask starts, with the first observation
-  ``(1, obs_dim)``: a LEGION agent infers its task latent ``z`` here (and, in ``recall``
-  mode, the knowledge component whose mean it will act with);
+  ``(1, obs_dim)``: a trained agent clears its per-subtask state and embeds the
+  instruction here; a LEGION agent then infers its task latent ``z`` from the observation
+  and the instruction at every step in ``act`` (in ``recall`` mode also the knowledge
+  component whose mean it acts with), as during training;
 * ``act(obs, subtask)`` — ``(B, obs_dim)`` float32 observations to ``(B, 4)`` actions in
   ``[-1, 1]``;
 * ``knowledge_component(subtask)`` — the knowledge-space component the policy used for

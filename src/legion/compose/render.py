@@ -6,8 +6,8 @@ display, :func:`select_gl_backend` picks OSMesa if its library is installed, els
 When none works, :class:`RenderUnavailable` says what to install; the command still runs.
 
 Videos are GIFs (Pillow, through imageio, which Meta-World already needs); with
-``imageio-ffmpeg`` installed a ``.mp4`` path writes MP4. The timeline needs matplotlib
-(the project's ``dev`` extras).
+``imageio-ffmpeg`` installed a ``.mp4`` path writes MP4. The timeline is drawn with
+matplotlib (a dependency of the package).
 """
 
 from __future__ import annotations
@@ -144,7 +144,7 @@ def plot_timeline(record, path: str | Path) -> Path:
         import matplotlib.pyplot as plt
     except ImportError:
         raise LegionError(
-            "the timeline plot needs matplotlib: pip install matplotlib (the dev extras)"
+            "the timeline plot needs matplotlib, a dependency of legion: pip install matplotlib"
         ) from None
     path = Path(path)
     n = len(record.subtasks)

@@ -266,8 +266,10 @@ class FrozenAgent:
         self.last_components: list[int] | None = None
 
     def prepare(self, instruction: str) -> None:
-        """Embed (or resolve) the instruction and run the task encoder once, outside the
-        control loop; neither draws random numbers nor changes the actions that follow."""
+        """Embed (or resolve) the instruction, outside the control loop, and run the task
+        encoder once on a zero observation to warm it up (z itself is inferred from each
+        observation in :meth:`act`); neither draws random numbers nor changes the actions
+        that follow."""
         cond = self.condition(instruction)
         if self.is_legion and cond.side is not None:
             with torch.no_grad():
