@@ -39,9 +39,12 @@ def assert_same_curves(run: Path, reference: Path) -> None:
     assert training_rows(run) == training_rows(reference)
 
 
-def kill_after_checkpoint(args: list[str], out: Path, checkpoint: str, timeout: float = 180):
+def signal_after_checkpoint(
+    args: list[str], out: Path, checkpoint: str, sig: int, timeout: float = 180
+) -> tuple[int, str]:
     """Start ``legion ARGS`` writing into ``out``, wait until its newest checkpoint is at least
-    ``checkpoint`` (e.g. ``"step-000000000600"``) and training has moved on, then SIGKILL it."""
+    ``checkpoint`` (e.g. ``"step-000000000600"``) and training has moved on, then send it
+    ``sig``; returns its exit status and stderr once it has ended."""
     proc = subprocess.Popen(LEGION + list(args), stderr=subprocess.PIPE, text=True)
     deadline = time.time() + timeout
     latest = Path(out) / "checkpoints" / "LATEST"
@@ -50,9 +53,15 @@ def kill_after_checkpoint(args: list[str], out: Path, checkpoint: str, timeout: 
             break
         time.sleep(0.05)
     time.sleep(0.3)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL, proc.returncode
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=timeout)
+    return proc.returncode, err
+
+
+def kill_after_checkpoint(args: list[str], out: Path, checkpoint: str, timeout: float = 180):
+    """:func:`signal_after_checkpoint` with SIGKILL: a crash, no chance to clean up."""
+    code, _ = signal_after_checkpoint(args, out, checkpoint, signal.SIGKILL, timeout)
+    assert code == -signal.SIGKILL, code
 
 
 def report_rows(report_dir: Path) -> list[str]:

@@ -3,6 +3,8 @@ Meta-World — a smoke task set to completion, a run folder the metrics read, eq
 task, and a resume after SIGKILL that continues bit for bit."""
 
 import json
+import os
+import signal
 
 import numpy as np
 import pytest
@@ -15,7 +17,7 @@ from legion.errors import LegionError
 from legion.report.build import build_report
 from legion.report.runs import group_runs, load_runs
 from legion.train.config import resolve_config
-from legion.train.lifelong import make_learner
+from legion.train.lifelong import TrainingStopped, make_learner
 from legion.train.multitask import ALL_TASKS, MultitaskLearner
 from runtools import assert_same_curves, legion, read_csv, report_rows
 
@@ -259,6 +261,30 @@ def test_multitask_resume_after_sigkill_continues_bit_for_bit(tmp_path, runs, ag
     for key in ("actor", "critic"):
         for param, t in ref["sac"][key].items():
             assert torch.equal(got["sac"][key][param], t), (key, param)
+
+
+def test_multitask_stops_on_sigterm_after_a_checkpoint_and_resumes_exactly(
+    tmp_path, runs, monkeypatch
+):
+    reference, _, _ = runs("mtsac")
+    cfg = resolve_config("smoke", SMALL + ["agent=mtsac"])
+    learner = make_learner(cfg, tmp_path / "run")
+    write = learner.checkpoint
+
+    def write_then_signal():
+        path = write()
+        if path.name == "step-000000000200":
+            os.kill(os.getpid(), signal.SIGTERM)  # as a scheduler preempting the job
+        return path
+
+    monkeypatch.setattr(learner, "checkpoint", write_then_signal)
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(TrainingStopped, match="stopped by SIGTERM at env step 200") as stop:
+        learner.train()
+    assert stop.value.checkpoint.name == "step-000000000200"
+    assert signal.getsignal(signal.SIGTERM) is before, "the handler is removed"
+    make_learner(cfg, tmp_path / "run", resume=True).train()
+    assert_same_curves(tmp_path / "run", reference)
 
 
 def test_agents_refuse_the_mode_they_do_not_run_in(tmp_path):

@@ -15,7 +15,7 @@ from legion.errors import LegionError
 from legion.train.checkpoint import latest_checkpoint, load_checkpoint
 from legion.train.config import resolve_config
 from legion.train.lifelong import Learner, NonFiniteError
-from runtools import kill_after_checkpoint, legion, read_csv
+from runtools import kill_after_checkpoint, legion, read_csv, signal_after_checkpoint
 from runtools import training_rows as train_rows
 
 #: A very small stream: two tasks, 600 steps each, tiny networks, one thread.
@@ -239,6 +239,26 @@ def reference_run(tmp_path_factory):
 def test_resume_after_sigkill_mid_task_gives_identical_curves(tmp_path, reference_run):
     out = tmp_path / "run"
     kill_after_checkpoint(train_args(out), out, "step-000000000600")
+    cli("train", "--resume", str(out))
+    assert eval_rows(out) == eval_rows(reference_run)
+    assert train_rows(out) == train_rows(reference_run)
+    assert read_csv(out / "episodes.csv") == read_csv(reference_run / "episodes.csv")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_a_signal_stops_training_after_a_checkpoint_and_resume_is_exact(
+    tmp_path, reference_run, sig
+):
+    out = tmp_path / "run"
+    code, err = signal_after_checkpoint(train_args(out), out, "step-000000000300", sig)
+    assert code == 128 + sig, err
+    stopped = latest_checkpoint(out).name
+    step = int(stopped.removeprefix("step-"))
+    assert 300 <= step < 1200, "stopped mid-stream, at the end of an episode"
+    assert f"stopped by {sig.name} at env step {step:,}, checkpoint {stopped} written" in err
+    assert f"continue with: legion train --resume {out}" in err
+    log = (out / "log.txt").read_text()
+    assert f"{sig.name}: stopping after a checkpoint" in log and not (out / "summary.json").exists()
     cli("train", "--resume", str(out))
     assert eval_rows(out) == eval_rows(reference_run)
     assert train_rows(out) == train_rows(reference_run)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 #: Keys that may differ between a run and its resumption (they do not change results).
@@ -129,7 +130,16 @@ def cmd_train(args: argparse.Namespace) -> int:
         mode = "-mt" if cfg.mode == "multitask" else ""
         out = Path(args.out or f"runs/{args.preset}{mode}-{cfg.agent}-seed{cfg.seed}")
         learner = make_learner(cfg, out)
-    summary = learner.train()
+    from legion.train.lifelong import TrainingStopped
+
+    try:
+        summary = learner.train()
+    except TrainingStopped as stop:
+        print(
+            f"legion: {stop}; continue with: legion train --resume {learner.run.path}",
+            file=sys.stderr,
+        )
+        return 128 + stop.signum
     _print_summary(learner.run.path, summary)
     if not args.resume:
         _print_next(args.preset, learner.run.path)

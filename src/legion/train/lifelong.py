@@ -13,13 +13,19 @@ For each visit of the stream (task, position, loop):
 
 Checkpoints are written at episode boundaries (and task ends), where the only environment
 state is its layout generator, so a resumed run continues bit for bit: the same curves as a
-run never interrupted.
+run never interrupted. SIGINT (Ctrl-C) or SIGTERM (a cluster's preemption) asks the loop to
+write one more checkpoint at the end of the episode under way and stop
+(:class:`TrainingStopped`); a second signal stops at once.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import signal
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -47,6 +53,22 @@ LOOP_SEED_STRIDE = 100_003
 
 class NonFiniteError(LegionError):
     """A loss or observation became NaN/inf; the run stopped, its last checkpoint is intact."""
+
+
+#: Signals that stop training after a checkpoint (see the module doc).
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class TrainingStopped(Exception):
+    """Training stopped on a signal right after writing a checkpoint; ``legion train
+    --resume`` continues from it exactly as if the run had not stopped."""
+
+    def __init__(self, signum: int, step: int, checkpoint: Path) -> None:
+        self.signum, self.step, self.checkpoint = signum, step, checkpoint
+        super().__init__(
+            f"stopped by {signal.Signals(signum).name} at env step {step:,}, "
+            f"checkpoint {checkpoint.name} written"
+        )
 
 
 @dataclass
@@ -104,6 +126,7 @@ class Learner:
         self.train_seconds = 0.0
         self.eval_seconds = 0.0
         self._clock: tuple[float, float] | None = None
+        self._stop_signal: int | None = None
         self._batch = Batch.allocate(cfg.sac.batch_size, self.obs_dim, ACTION_DIM)
         self._tbatch = self._batch.to_torch(self.device)
         self.evaluator = Evaluator(
@@ -235,8 +258,9 @@ class Learner:
         total = self.stream.total_steps
         bar = self.run.progress_bar(total, self.pos.global_step)
         try:
-            while self.pos.visit < len(self.schedule):
-                self._run_visit(bar)
+            with self._stop_on_signals():
+                while self.pos.visit < len(self.schedule):
+                    self._run_visit(bar)
             self._flush_stats()
         except NonFiniteObservation as err:
             visit = self.schedule[self.pos.visit]
@@ -295,17 +319,53 @@ class Learner:
                 ep_return, ep_success, ep_len = 0.0, False, 0
                 if last_step:
                     break
-                if checkpoint_due:
+                if checkpoint_due or self._stop_signal is not None:
                     self._env_rng_state = env.mw.np_random.bit_generator.state
-                    self.checkpoint()
+                    path = self.checkpoint()
                     self._env_rng_state = None
                     checkpoint_due = False
+                    self._stop_if_asked(path)
                 obs, _ = env.reset()
             if g % 100 == 0:
                 t_last, s_last = self._show_progress(bar, visit, t_last, s_last)
         env.close()
         self._end_visit(bar, visit)
         self._stop_clock()
+
+    @contextlib.contextmanager
+    def _stop_on_signals(self) -> Iterator[None]:
+        """While training, the first SIGINT or SIGTERM asks for a checkpoint at the end of the
+        episode under way and a stop (:meth:`_stop_if_asked`); a second one stops at once
+        (``KeyboardInterrupt``). Outside the main thread signals are left alone."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+
+        def ask(signum: int, frame: Any) -> None:
+            if self._stop_signal is not None:
+                raise KeyboardInterrupt
+            self._stop_signal = signum
+            self.run.log(
+                f"{signal.Signals(signum).name}: stopping after a checkpoint at the end of "
+                "this episode (send it again to stop at once, losing the steps since the "
+                f"last checkpoint, {self._latest_name()})"
+            )
+
+        previous = {s: signal.getsignal(s) for s in STOP_SIGNALS}
+        for s in STOP_SIGNALS:
+            signal.signal(s, ask)
+        try:
+            yield
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+
+    def _stop_if_asked(self, checkpoint: Path) -> None:
+        """Stop after ``checkpoint`` if a signal asked for it."""
+        if self._stop_signal is not None:
+            stop = TrainingStopped(self._stop_signal, self.pos.global_step, checkpoint)
+            self.run.log(str(stop))
+            raise stop
 
     def _start_clock(self) -> None:
         """Training time runs from here (a visit starts or resumes) to :meth:`_stop_clock`."""

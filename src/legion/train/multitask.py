@@ -112,12 +112,13 @@ class MultitaskLearner(Learner):
                 ep_return[i], ep_success[i], ep_len[i] = 0.0, False, 0
             if last_round:
                 break
-            if checkpoint_due and done.all():
+            if (checkpoint_due or self._stop_signal is not None) and done.all():
                 # every env between episodes: their layout generators are the only env state
                 self._env_rng_state = [env.mw.np_random.bit_generator.state for env in envs]
-                self.checkpoint()
+                path = self.checkpoint()
                 self._env_rng_state = None
                 checkpoint_due = False
+                self._stop_if_asked(path)
             for i in ended:
                 obs[i] = envs[i].reset()[0]
             if g // 100 != (g - n) // 100:
