@@ -3,14 +3,16 @@ PY ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+TORCH_INDEX ?=
 
 .PHONY: demo test test-slow lint format bench clean system-deps
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	# The CPU build of torch first, so that no dependency pulls a CUDA build.
-	$(BIN)/pip install -q torch==2.13.0
+	# torch first, pinned, so that no dependency pulls another build; TORCH_INDEX picks
+	# where from (e.g. make TORCH_INDEX=https://download.pytorch.org/whl/cpu for the CPU build)
+	$(BIN)/pip install -q torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
 	$(BIN)/pip install -q -e ".[dev]"
 	touch $(STAMP)
 

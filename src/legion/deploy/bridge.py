@@ -114,7 +114,7 @@ def check_bind_host(host: str, allow_remote: bool = False) -> str:
         raise LegionError(
             f"refusing to listen on {host!r} ({', '.join(sorted(addrs))}): the bridge listens "
             "on loopback only (127.0.0.1); it does not encrypt, so reach other hosts through an "
-            "SSH tunnel or a VPN (or pass allow_remote=True / --allow-remote knowingly)"
+            "SSH tunnel or a VPN (or, knowingly, serve from Python with allow_remote=True)"
         )
     return sorted(addrs)[0]
 

@@ -61,7 +61,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         choices=["lifelong", "multitask"],
         help="lifelong (default: tasks one after another) or multitask (all tasks at once)",
     )
-    p.add_argument("--out", help="run folder to create (default: runs/PRESET-AGENT-seedN)")
+    p.add_argument(
+        "--out",
+        help="run folder to create (default: runs/PRESET-AGENT-seedN; multi-task: "
+        "runs/PRESET-mt-AGENT-seedN)",
+    )
     p.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR")
     p.add_argument("--seed", type=int, help="shorthand for seed=N")
     p.add_argument("--help-config", action="store_true", help="list every config key")
