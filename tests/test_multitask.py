@@ -263,21 +263,22 @@ def test_multitask_resume_after_sigkill_continues_bit_for_bit(tmp_path, runs, ag
             assert torch.equal(got["sac"][key][param], t), (key, param)
 
 
-def test_multitask_stops_on_sigterm_after_a_checkpoint_and_resumes_exactly(
+def test_multitask_stops_on_sigterm_at_the_end_of_the_episode_and_resumes_exactly(
     tmp_path, runs, monkeypatch
 ):
     reference, _, _ = runs("mtsac")
-    cfg = resolve_config("smoke", SMALL + ["agent=mtsac"])
+    # no regular checkpoint mid-run: the stop's checkpoint at step 200 is the only one
+    cfg = resolve_config("smoke", SMALL + ["agent=mtsac", "checkpoint_every=1000"])
     learner = make_learner(cfg, tmp_path / "run")
-    write = learner.checkpoint
+    after = learner._after_env_step
 
-    def write_then_signal():
-        path = write()
-        if path.name == "step-000000000200":
-            os.kill(os.getpid(), signal.SIGTERM)  # as a scheduler preempting the job
-        return path
+    def step_then_signal(*args):
+        due = after(*args)
+        if learner.pos.global_step == 150:  # mid-episode, as a scheduler preempting the job
+            os.kill(os.getpid(), signal.SIGTERM)
+        return due
 
-    monkeypatch.setattr(learner, "checkpoint", write_then_signal)
+    monkeypatch.setattr(learner, "_after_env_step", step_then_signal)
     before = signal.getsignal(signal.SIGTERM)
     with pytest.raises(TrainingStopped, match="stopped by SIGTERM at env step 200") as stop:
         learner.train()
@@ -285,6 +286,7 @@ def test_multitask_stops_on_sigterm_after_a_checkpoint_and_resumes_exactly(
     assert signal.getsignal(signal.SIGTERM) is before, "the handler is removed"
     make_learner(cfg, tmp_path / "run", resume=True).train()
     assert_same_curves(tmp_path / "run", reference)
+    assert read_csv(tmp_path / "run" / "episodes.csv") == read_csv(reference / "episodes.csv")
 
 
 def test_agents_refuse_the_mode_they_do_not_run_in(tmp_path):

@@ -1,6 +1,7 @@
 """The lifelong loop on real Meta-World: run folders, success matrix, resume, bad input."""
 
 import json
+import os
 import shutil
 import signal
 import time
@@ -14,7 +15,7 @@ from legion.agents.method import METHODS, Method
 from legion.errors import LegionError
 from legion.train.checkpoint import latest_checkpoint, load_checkpoint
 from legion.train.config import resolve_config
-from legion.train.lifelong import Learner, NonFiniteError
+from legion.train.lifelong import Learner, NonFiniteError, TrainingStopped, make_learner
 from runtools import kill_after_checkpoint, legion, read_csv, signal_after_checkpoint
 from runtools import training_rows as train_rows
 
@@ -245,24 +246,65 @@ def test_resume_after_sigkill_mid_task_gives_identical_curves(tmp_path, referenc
     assert read_csv(out / "episodes.csv") == read_csv(reference_run / "episodes.csv")
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
-def test_a_signal_stops_training_after_a_checkpoint_and_resume_is_exact(
-    tmp_path, reference_run, sig
-):
+def test_ctrl_c_stops_training_after_a_checkpoint_and_says_how_to_resume(tmp_path, reference_run):
     out = tmp_path / "run"
-    code, err = signal_after_checkpoint(train_args(out), out, "step-000000000300", sig)
-    assert code == 128 + sig, err
+    code, err = signal_after_checkpoint(train_args(out), out, "step-000000000300", signal.SIGINT)
+    assert code == 128 + signal.SIGINT, err
     stopped = latest_checkpoint(out).name
     step = int(stopped.removeprefix("step-"))
-    assert 300 <= step < 1200, "stopped mid-stream, at the end of an episode"
-    assert f"stopped by {sig.name} at env step {step:,}, checkpoint {stopped} written" in err
+    assert 300 <= step < 1200 and step % 150 == 0, "stopped mid-stream, at an episode's end"
+    assert f"stopped by SIGINT at env step {step:,}, checkpoint {stopped} written" in err
     assert f"continue with: legion train --resume {out}" in err
     log = (out / "log.txt").read_text()
-    assert f"{sig.name}: stopping after a checkpoint" in log and not (out / "summary.json").exists()
+    assert "SIGINT: stopping after a checkpoint" in log and not (out / "summary.json").exists()
     cli("train", "--resume", str(out))
     assert eval_rows(out) == eval_rows(reference_run)
     assert train_rows(out) == train_rows(reference_run)
-    assert read_csv(out / "episodes.csv") == read_csv(reference_run / "episodes.csv")
+
+
+def _signal_at(monkeypatch, learner, step: int) -> None:
+    """Send this process SIGTERM right after env step ``step`` (as a scheduler would)."""
+    after = learner._after_env_step
+
+    def step_then_signal(*args):
+        due = after(*args)
+        if learner.pos.global_step == step:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return due
+
+    monkeypatch.setattr(learner, "_after_env_step", step_then_signal)
+
+
+@pytest.mark.parametrize(
+    "extra, at, stop",
+    [
+        ([], 320, 450),  # mid-episode: the episode ends at 450, no regular checkpoint there
+        ([], 460, 600),  # in a visit's last episode: stops at the visit's end
+        # training statistics and update debt under way at the stop
+        (["log_every=200", "updates_per_step=0.5"], 320, 450),
+    ],
+    ids=["mid-episode", "last-episode", "stats-and-debt"],
+)
+def test_sigterm_stops_at_the_end_of_the_episode_and_resume_is_exact(
+    tmp_path, reference_run, monkeypatch, extra, at, stop
+):
+    cfg = tiny(*extra)
+    reference = reference_run
+    if extra:
+        reference = tmp_path / "reference"
+        make_learner(cfg, reference).train()
+    out = tmp_path / "run"
+    learner = make_learner(cfg, out)
+    _signal_at(monkeypatch, learner, at)
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(TrainingStopped, match=f"stopped by SIGTERM at env step {stop}") as info:
+        learner.train()
+    assert info.value.checkpoint.name == f"step-{stop:012d}" == latest_checkpoint(out).name
+    assert signal.getsignal(signal.SIGTERM) is before, "the handler is removed"
+    make_learner(cfg, out, resume=True).train()
+    assert eval_rows(out) == eval_rows(reference)
+    assert train_rows(out) == train_rows(reference)
+    assert read_csv(out / "episodes.csv") == read_csv(reference / "episodes.csv")
 
 
 def test_resume_after_sigkill_mid_checkpoint_write(tmp_path, reference_run):

@@ -127,6 +127,7 @@ class Learner:
         self.eval_seconds = 0.0
         self._clock: tuple[float, float] | None = None
         self._stop_signal: int | None = None
+        self._stop_noted = False
         self._batch = Batch.allocate(cfg.sac.batch_size, self.obs_dim, ACTION_DIM)
         self._tbatch = self._batch.to_torch(self.device)
         self.evaluator = Evaluator(
@@ -328,6 +329,7 @@ class Learner:
                 obs, _ = env.reset()
             if g % 100 == 0:
                 t_last, s_last = self._show_progress(bar, visit, t_last, s_last)
+                self._note_stop()
         env.close()
         self._end_visit(bar, visit)
         self._stop_clock()
@@ -335,8 +337,13 @@ class Learner:
     @contextlib.contextmanager
     def _stop_on_signals(self) -> Iterator[None]:
         """While training, the first SIGINT or SIGTERM asks for a checkpoint at the end of the
-        episode under way and a stop (:meth:`_stop_if_asked`); a second one stops at once
-        (``KeyboardInterrupt``). Outside the main thread signals are left alone."""
+        episode under way (or of the visit, when that comes first) and a stop
+        (:meth:`_stop_if_asked`); a second one stops at once (``KeyboardInterrupt``). The
+        handler only records the signal; the loop says so (:meth:`_note_stop`). Signals
+        ignored when training starts (``SIG_IGN``, e.g. SIGINT of a background job) stay
+        ignored; outside the main thread signals are left alone."""
+        self._stop_signal = None
+        self._stop_noted = False
         if threading.current_thread() is not threading.main_thread():
             yield
             return
@@ -345,26 +352,34 @@ class Learner:
             if self._stop_signal is not None:
                 raise KeyboardInterrupt
             self._stop_signal = signum
-            self.run.log(
-                f"{signal.Signals(signum).name}: stopping after a checkpoint at the end of "
-                "this episode (send it again to stop at once, losing the steps since the "
-                f"last checkpoint, {self._latest_name()})"
-            )
 
         previous = {s: signal.getsignal(s) for s in STOP_SIGNALS}
-        for s in STOP_SIGNALS:
-            signal.signal(s, ask)
+        for s, handler in previous.items():
+            if handler is not signal.SIG_IGN:
+                signal.signal(s, ask)
         try:
             yield
         finally:
             for s, handler in previous.items():
-                signal.signal(s, handler)
+                signal.signal(s, signal.SIG_DFL if handler is None else handler)
+
+    def _note_stop(self) -> None:
+        """Log, once, that a signal asked for a stop (called from the loop, not the handler)."""
+        if self._stop_signal is not None and not self._stop_noted:
+            self._stop_noted = True
+            self.run.log(
+                f"{signal.Signals(self._stop_signal).name}: stopping after a checkpoint at the "
+                "end of this episode (send it again to stop at once, losing the steps since "
+                f"the last checkpoint, {self._latest_name()})"
+            )
 
     def _stop_if_asked(self, checkpoint: Path) -> None:
         """Stop after ``checkpoint`` if a signal asked for it."""
         if self._stop_signal is not None:
+            self._note_stop()
             stop = TrainingStopped(self._stop_signal, self.pos.global_step, checkpoint)
             self.run.log(str(stop))
+            self.run.close()
             raise stop
 
     def _start_clock(self) -> None:
@@ -426,8 +441,11 @@ class Learner:
         self.method.on_task_end(visit)
         self.pos.visit += 1
         self.pos.step = 0
-        if self.cfg.checkpoint_every:
-            self.checkpoint()
+        more = self.pos.visit < len(self.schedule)
+        if self.cfg.checkpoint_every or (more and self._stop_signal is not None):
+            path = self.checkpoint()
+            if more:
+                self._stop_if_asked(path)
 
     def _evaluate_now(self, visit: TaskVisit, end_of_task: bool) -> None:
         res = self.evaluate()

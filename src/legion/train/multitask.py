@@ -123,6 +123,7 @@ class MultitaskLearner(Learner):
                 obs[i] = envs[i].reset()[0]
             if g // 100 != (g - n) // 100:
                 t_last, s_last = self._show_progress(bar, visit, t_last, s_last)
+                self._note_stop()
         for env in envs:
             env.close()
         self._end_visit(bar, visit)

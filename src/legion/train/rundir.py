@@ -193,10 +193,12 @@ class RunFolder:
                     reader = csv.reader(f)
                     next(reader, None)
                     rows = [r for r in reader if r and int(r[0]) <= step]
-            with open(path, "w", newline="") as f:
+            tmp = path.with_suffix(path.suffix + ".tmp")
+            with open(tmp, "w", newline="") as f:
                 w = csv.writer(f)
                 w.writerow(fields)
                 w.writerows(rows)
+            os.replace(tmp, path)  # a crash here leaves the old log, never a truncated one
         self._open_tb(purge_step=step + 1)
 
     def state(self) -> dict[str, Any]:
@@ -297,12 +299,17 @@ class RunFolder:
 
     # ------------------------------------------------------------------ results
 
+    def close(self) -> None:
+        """Flush and close the TensorBoard writer (the CSV logs are closed after each write)."""
+        if self._tb:
+            self._tb.close()
+            self._tb = None
+
     def finish(self, summary: dict[str, Any]) -> dict[str, Any]:
         """Write matrices, curves, data ratio, metrics, summary and report."""
         from legion.train.results import write_results
 
         out = write_results(self.path, summary)
-        if self._tb:
-            self._tb.close()
+        self.close()
         self.log(f"finished: results in {self.path}")
         return out
