@@ -321,11 +321,8 @@ class Learner:
                 if last_step:
                     break
                 if checkpoint_due or self._stop_signal is not None:
-                    self._env_rng_state = env.mw.np_random.bit_generator.state
-                    path = self.checkpoint()
-                    self._env_rng_state = None
+                    self._boundary_checkpoint(env.mw.np_random.bit_generator.state)
                     checkpoint_due = False
-                    self._stop_if_asked(path)
                 obs, _ = env.reset()
             if g % 100 == 0:
                 t_last, s_last = self._show_progress(bar, visit, t_last, s_last)
@@ -372,6 +369,14 @@ class Learner:
                 "end of this episode (send it again to stop at once, losing the steps since "
                 f"the last checkpoint, {self._latest_name()})"
             )
+
+    def _boundary_checkpoint(self, env_rng_state: Any) -> None:
+        """A checkpoint at an episode boundary, where the envs' layout generators
+        (``env_rng_state``) are their only state; then the stop a signal asked for, if any."""
+        self._env_rng_state = env_rng_state
+        path = self.checkpoint()
+        self._env_rng_state = None
+        self._stop_if_asked(path)
 
     def _stop_if_asked(self, checkpoint: Path) -> None:
         """Stop after ``checkpoint`` if a signal asked for it."""

@@ -113,12 +113,9 @@ class MultitaskLearner(Learner):
             if last_round:
                 break
             if (checkpoint_due or self._stop_signal is not None) and done.all():
-                # every env between episodes: their layout generators are the only env state
-                self._env_rng_state = [env.mw.np_random.bit_generator.state for env in envs]
-                path = self.checkpoint()
-                self._env_rng_state = None
+                # every env between episodes
+                self._boundary_checkpoint([env.mw.np_random.bit_generator.state for env in envs])
                 checkpoint_due = False
-                self._stop_if_asked(path)
             for i in ended:
                 obs[i] = envs[i].reset()[0]
             if g // 100 != (g - n) // 100:

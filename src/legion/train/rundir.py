@@ -132,6 +132,28 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"{type(o).__name__} is not JSON serialisable")
 
 
+def trim_csv(path: Path, step: int, header: list[str] | None = None) -> None:
+    """Keep the rows of a step-indexed CSV log (its first column a step) up to ``step``,
+    under ``header`` (default: the file's own; a missing file becomes ``header`` alone).
+    Written to a temporary file and renamed: a crash leaves the old log, never a truncated
+    one."""
+    rows: list[list[str]] = []
+    if path.exists():
+        with open(path, newline="") as f:
+            rows = list(csv.reader(f))
+    if header is None:
+        if not rows:
+            return
+        header = rows[0]
+    keep = [r for r in rows[1:] if r and int(r[0]) <= step]
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(keep)
+    os.replace(tmp, path)
+
+
 def write_json(path: Path, data: Any) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(data, indent=2, default=_json_default, allow_nan=True) + "\n")
@@ -186,19 +208,7 @@ class RunFolder:
     def resume(self, state: dict[str, Any], step: int) -> None:
         """Trim every log to what the checkpoint at ``step`` had written."""
         for name, fields in CSV_FILES.items():
-            path = self.path / name
-            rows = []
-            if path.exists():
-                with open(path, newline="") as f:
-                    reader = csv.reader(f)
-                    next(reader, None)
-                    rows = [r for r in reader if r and int(r[0]) <= step]
-            tmp = path.with_suffix(path.suffix + ".tmp")
-            with open(tmp, "w", newline="") as f:
-                w = csv.writer(f)
-                w.writerow(fields)
-                w.writerows(rows)
-            os.replace(tmp, path)  # a crash here leaves the old log, never a truncated one
+            trim_csv(self.path / name, step, header=fields)
         self._open_tb(purge_step=step + 1)
 
     def state(self) -> dict[str, Any]:

@@ -29,9 +29,10 @@ import torch
 
 from legion.agents.legion.config import Z_MODES, LegionConfig
 from legion.agents.legion.model import UpstreamModel, gaussian_log_scores
-from legion.agents.legion.record import KnowledgeRecord, summarize_refit, trim_csv
+from legion.agents.legion.record import KnowledgeRecord, summarize_refit
 from legion.agents.method import Method, TaskVisit, register
 from legion.errors import LegionError
+from legion.train.rundir import trim_csv
 
 if TYPE_CHECKING:
     from legion.replay import TorchBatch

@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from legion.train.rundir import trim_csv
+
 FORMAT = "legion.knowledge-record/1"
 HISTORY_FIELDS = [
     "step",
@@ -193,16 +195,3 @@ class KnowledgeRecord:
         hist = self.path / "history.csv"
         if hist.exists():
             trim_csv(hist, step)
-
-
-def trim_csv(path: Path, step: int) -> None:
-    """Keep the header and the rows whose first column (a step) is <= ``step``."""
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    if not rows:
-        return
-    keep = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= step]
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        csv.writer(f).writerows(keep)
-    os.replace(tmp, path)
