@@ -142,6 +142,27 @@ def test_failed_subtasks_are_recorded_and_the_command_fails():
     json.dumps(record.to_dict())
 
 
+def test_a_subtask_already_done_counts_at_its_first_step_in_the_summary():
+    from legion.compose.measure import csv_rows, markdown_table, summarise
+
+    steps = [("drawer-open", "o"), ("drawer-close", "c")]
+    still = Executor("table", [t for t, _ in steps], PaperPolicy(), seed=0, max_steps=20)
+    idle = still.run(steps)  # the drawer never opens, so it is closed when drawer-close starts
+    assert [(s.success, s.success_step) for s in idle.subtasks] == [(False, None), (True, 1)]
+    expert = Executor("table", [t for t, _ in steps], ExpertPolicy(), seed=0).run(steps)
+    assert all(s.success and s.success_step > 1 for s in expert.subtasks)
+    ids = [t for t, _ in steps]
+    summary = summarise([idle, expert], [ids, ids], ids)
+    assert [(t.successes, t.at_first_step) for t in summary.steps] == [(1, 0), (2, 1)]
+    table = markdown_table([summary]).splitlines()
+    assert table[4:6] == [
+        "| table/drawer-open | 0.50 (1/2) |",
+        "| table/drawer-close | 1.00 (2/2, 1 at step 1) |",
+    ]
+    rows = csv_rows([summary])
+    assert rows[0][-1] == "at_first_step" and [r[-1] for r in rows[1:]] == [0, 1, 1, ""]
+
+
 def test_plug_check_and_latched_button():
     executor = Executor("table", ["peg-unplug-side", "button-press-topdown"], ExpertPolicy())
     session = executor.session

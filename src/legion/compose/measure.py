@@ -10,7 +10,10 @@ scene's upper bound. :func:`write_summaries` writes ``summary.json``, ``summary.
 
 A subtask counts as a success when it reached its task's success while it ran (as in the
 record); a command succeeds when every subtask did and every end-state check passed
-(:attr:`~legion.compose.executor.CommandRecord.success`).
+(:attr:`~legion.compose.executor.CommandRecord.success`). A success at a subtask's first
+step means its state already met the success before the policy did anything (drawer-close
+after a failed drawer-open: the drawer is still closed); :attr:`StepTally.at_first_step`
+counts those, and the table shows them beside the successes.
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ class StepTally:
     runs: int = 0
     successes: int = 0
     end_ok: int = 0  #: repetitions whose end-state check did not fail (superseded included)
+    at_first_step: int = 0  #: successes at the subtask's first step (already done before it)
 
     @property
     def success_rate(self) -> float:
@@ -121,6 +125,7 @@ def summarise(
             tally = tallies[sid]
             tally.runs += 1
             tally.successes += int(sub.success)
+            tally.at_first_step += int(sub.success and sub.success_step == 1)
             tally.end_ok += int(sub.end_state is not False)
         summary.command_successes += int(record.success)
         summary.end_states_ok += int(record.end_state_ok)
@@ -128,8 +133,11 @@ def summarise(
     return summary
 
 
-def _fraction(hits: int, runs: int) -> str:
-    return f"{hits / runs:.2f} ({hits}/{runs})" if runs else "NA"
+def _fraction(hits: int, runs: int, at_first_step: int = 0) -> str:
+    if not runs:
+        return "NA"
+    first = f", {at_first_step} at step 1" if at_first_step else ""
+    return f"{hits / runs:.2f} ({hits}/{runs}{first})"
 
 
 def _label(summary: OrdersSummary) -> str:
@@ -137,8 +145,9 @@ def _label(summary: OrdersSummary) -> str:
 
 
 def markdown_table(summaries: Sequence[OrdersSummary]) -> str:
-    """One row per plan step (its success over the repetitions), then the mean subtask
-    success and the whole-command success; one column per policy."""
+    """One row per plan step (its success over the repetitions, and how many of those came
+    at the subtask's first step), then the mean subtask success and the whole-command
+    success; one column per policy."""
     head = summaries[0]
     seeds = head.seeds
     span = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {seeds[0]}-{seeds[-1]}"
@@ -149,7 +158,8 @@ def markdown_table(summaries: Sequence[OrdersSummary]) -> str:
         "|---|" + "---|" * len(summaries),
     ]
     for i, step in enumerate(head.steps):
-        cells = [_fraction(s.steps[i].successes, s.steps[i].runs) for s in summaries]
+        tallies = [s.steps[i] for s in summaries]
+        cells = [_fraction(t.successes, t.runs, t.at_first_step) for t in tallies]
         lines.append(f"| {step.task} | " + " | ".join(cells) + " |")
     lines.append(f"| {MEAN_ROW} | " + " | ".join(f"{s.subtask_success:.2f}" for s in summaries))
     lines[-1] += " |"
@@ -160,17 +170,20 @@ def markdown_table(summaries: Sequence[OrdersSummary]) -> str:
 
 def csv_rows(summaries: Sequence[OrdersSummary]) -> list[list[Any]]:
     """``summary.csv``: one row per policy and plan step, then its two whole-command rows."""
-    rows: list[list[Any]] = [["policy", "row", "task", "runs", "successes", "rate", "end_ok"]]
+    rows: list[list[Any]] = [
+        ["policy", "row", "task", "runs", "successes", "rate", "end_ok", "at_first_step"]
+    ]
     for s in summaries:
         for t in s.steps:
             rows.append([s.policy, t.id, t.task, t.runs, t.successes, f"{t.success_rate:.4f}"])
-            rows[-1].append(t.end_ok)
+            rows[-1] += [t.end_ok, t.at_first_step]
         runs = sum(t.runs for t in s.steps)
         hits = sum(t.successes for t in s.steps)
-        rows.append([s.policy, MEAN_ROW, "", runs, hits, f"{s.subtask_success:.4f}", ""])
+        first = sum(t.at_first_step for t in s.steps)
+        rows.append([s.policy, MEAN_ROW, "", runs, hits, f"{s.subtask_success:.4f}", "", first])
         rows.append(
             [s.policy, COMMAND_ROW, "", s.commands, s.command_successes]
-            + [f"{s.command_success_rate:.4f}", s.end_states_ok]
+            + [f"{s.command_success_rate:.4f}", s.end_states_ok, ""]
         )
     return rows
 
