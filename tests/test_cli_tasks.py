@@ -1,6 +1,8 @@
 """`legion tasks`, `legion check-env`, `legion language`: output and bad input."""
 
 import json
+import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -14,6 +16,29 @@ def run(capsys, *argv):
     code = main(list(argv))
     out, err = capsys.readouterr()
     return code, out, err
+
+
+@pytest.mark.parametrize("code", [0, 1, 2, 3])
+def test_the_console_script_exits_with_the_commands_status(monkeypatch, code):
+    import legion.cli
+
+    monkeypatch.setattr(legion.cli, "main", lambda: code)
+    with pytest.raises(SystemExit) as exit_:
+        legion.cli.run()
+    assert exit_.value.code == code
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_the_console_script_ends_by_the_signal_that_stopped_the_command(monkeypatch, sig):
+    import legion.cli
+
+    sent, handlers = [], {}
+    monkeypatch.setattr(legion.cli, "main", lambda: 128 + sig)
+    monkeypatch.setattr(legion.cli.signal, "signal", lambda s, h: handlers.update({s: h}))
+    monkeypatch.setattr(legion.cli.os, "kill", lambda pid, s: sent.append((pid, s)))
+    with pytest.raises(SystemExit):  # reached only because the kill above is a stand-in
+        legion.cli.run()
+    assert sent == [(os.getpid(), sig)] and handlers == {sig: signal.SIG_DFL}
 
 
 def test_tasks_lists_catalogue(capsys):

@@ -249,7 +249,7 @@ def test_resume_after_sigkill_mid_task_gives_identical_curves(tmp_path, referenc
 def test_ctrl_c_stops_training_after_a_checkpoint_and_says_how_to_resume(tmp_path, reference_run):
     out = tmp_path / "run"
     code, err = signal_after_checkpoint(train_args(out), out, "step-000000000300", signal.SIGINT)
-    assert code == 128 + signal.SIGINT, err
+    assert code == -signal.SIGINT, err  # it ends by the signal, so a calling shell stops too
     stopped = latest_checkpoint(out).name
     step = int(stopped.removeprefix("step-"))
     assert 300 <= step < 1200 and step % 150 == 0, "stopped mid-stream, at an episode's end"

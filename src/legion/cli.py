@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
+import os
+import signal
 import sys
 
 from legion import __version__
@@ -56,5 +59,28 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
 
+#: Exit statuses that mean "stopped by this signal" (128 + its number), for :func:`run`.
+STOP_SIGNALS = {128 + int(sig): sig for sig in (signal.SIGINT, signal.SIGTERM)}
+
+
+def run() -> None:
+    """The ``legion`` console script: :func:`main`, then, if a signal stopped the command
+    (exit status 130 or 143: a checkpoint written, or ``legion: interrupted``), end by that
+    signal rather than with the status, as Python does after an uncaught Ctrl-C. A calling
+    shell then sees a command killed by the signal (``$?`` still reads 130 or 143) and stops
+    a ``for`` loop over runs instead of going on to the next; Python's ``subprocess`` reports
+    a ``returncode`` of ``-2`` or ``-15``."""
+    code = main()
+    sig = STOP_SIGNALS.get(code)
+    if sig is None:
+        sys.exit(code)
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    signal.signal(sig, signal.SIG_DFL)
+    os.kill(os.getpid(), sig)
+    sys.exit(code)  # only if the signal is blocked
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()
