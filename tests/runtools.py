@@ -58,6 +58,20 @@ def signal_after_checkpoint(
     return proc.returncode, err
 
 
+def signal_at_step(monkeypatch, learner, step: int, sig: int = signal.SIGTERM) -> None:
+    """Send this process ``sig`` right after ``learner``'s env step ``step`` (as a scheduler
+    preempting the job would), from inside its training loop."""
+    after = learner._after_env_step
+
+    def step_then_signal(*args):
+        due = after(*args)
+        if learner.pos.global_step == step:
+            os.kill(os.getpid(), sig)
+        return due
+
+    monkeypatch.setattr(learner, "_after_env_step", step_then_signal)
+
+
 def kill_after_checkpoint(args: list[str], out: Path, checkpoint: str, timeout: float = 180):
     """:func:`signal_after_checkpoint` with SIGKILL: a crash, no chance to clean up."""
     code, _ = signal_after_checkpoint(args, out, checkpoint, signal.SIGKILL, timeout)

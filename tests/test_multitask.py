@@ -3,7 +3,6 @@ Meta-World — a smoke task set to completion, a run folder the metrics read, eq
 task, and a resume after SIGKILL that continues bit for bit."""
 
 import json
-import os
 import signal
 
 import numpy as np
@@ -19,7 +18,7 @@ from legion.report.runs import group_runs, load_runs
 from legion.train.config import resolve_config
 from legion.train.lifelong import TrainingStopped, make_learner
 from legion.train.multitask import ALL_TASKS, MultitaskLearner
-from runtools import assert_same_curves, legion, read_csv, report_rows
+from runtools import assert_same_curves, legion, read_csv, report_rows, signal_at_step
 
 OBS, N_TASKS, EMB, ACT = 5, 3, 8, 4
 AGENTS = ["mtsac", "film", "care", "legion"]
@@ -270,15 +269,7 @@ def test_multitask_stops_on_sigterm_at_the_end_of_the_episode_and_resumes_exactl
     # no regular checkpoint mid-run: the stop's checkpoint at step 200 is the only one
     cfg = resolve_config("smoke", SMALL + ["agent=mtsac", "checkpoint_every=1000"])
     learner = make_learner(cfg, tmp_path / "run")
-    after = learner._after_env_step
-
-    def step_then_signal(*args):
-        due = after(*args)
-        if learner.pos.global_step == 150:  # mid-episode, as a scheduler preempting the job
-            os.kill(os.getpid(), signal.SIGTERM)
-        return due
-
-    monkeypatch.setattr(learner, "_after_env_step", step_then_signal)
+    signal_at_step(monkeypatch, learner, 150)  # mid-episode
     before = signal.getsignal(signal.SIGTERM)
     with pytest.raises(TrainingStopped, match="stopped by SIGTERM at env step 200") as stop:
         learner.train()

@@ -1,7 +1,6 @@
 """The lifelong loop on real Meta-World: run folders, success matrix, resume, bad input."""
 
 import json
-import os
 import shutil
 import signal
 import time
@@ -16,7 +15,13 @@ from legion.errors import LegionError
 from legion.train.checkpoint import latest_checkpoint, load_checkpoint
 from legion.train.config import resolve_config
 from legion.train.lifelong import Learner, NonFiniteError, TrainingStopped, make_learner
-from runtools import kill_after_checkpoint, legion, read_csv, signal_after_checkpoint
+from runtools import (
+    kill_after_checkpoint,
+    legion,
+    read_csv,
+    signal_after_checkpoint,
+    signal_at_step,
+)
 from runtools import training_rows as train_rows
 
 #: A very small stream: two tasks, 600 steps each, tiny networks, one thread.
@@ -262,19 +267,6 @@ def test_ctrl_c_stops_training_after_a_checkpoint_and_says_how_to_resume(tmp_pat
     assert train_rows(out) == train_rows(reference_run)
 
 
-def _signal_at(monkeypatch, learner, step: int) -> None:
-    """Send this process SIGTERM right after env step ``step`` (as a scheduler would)."""
-    after = learner._after_env_step
-
-    def step_then_signal(*args):
-        due = after(*args)
-        if learner.pos.global_step == step:
-            os.kill(os.getpid(), signal.SIGTERM)
-        return due
-
-    monkeypatch.setattr(learner, "_after_env_step", step_then_signal)
-
-
 @pytest.mark.parametrize(
     "extra, at, stop",
     [
@@ -295,7 +287,7 @@ def test_sigterm_stops_at_the_end_of_the_episode_and_resume_is_exact(
         make_learner(cfg, reference).train()
     out = tmp_path / "run"
     learner = make_learner(cfg, out)
-    _signal_at(monkeypatch, learner, at)
+    signal_at_step(monkeypatch, learner, at)
     before = signal.getsignal(signal.SIGTERM)
     with pytest.raises(TrainingStopped, match=f"stopped by SIGTERM at env step {stop}") as info:
         learner.train()

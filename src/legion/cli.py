@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import logging
 import os
 import signal
 import sys
@@ -60,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 #: Exit statuses that mean "stopped by this signal" (128 + its number), for :func:`run`.
-STOP_SIGNALS = {128 + int(sig): sig for sig in (signal.SIGINT, signal.SIGTERM)}
+SIGNAL_STATUSES = {128 + int(sig): sig for sig in (signal.SIGINT, signal.SIGTERM)}
 
 
 def run() -> None:
@@ -71,10 +70,9 @@ def run() -> None:
     a ``for`` loop over runs instead of going on to the next; Python's ``subprocess`` reports
     a ``returncode`` of ``-2`` or ``-15``."""
     code = main()
-    sig = STOP_SIGNALS.get(code)
+    sig = SIGNAL_STATUSES.get(code)
     if sig is None:
         sys.exit(code)
-    logging.shutdown()
     sys.stdout.flush()
     sys.stderr.flush()
     signal.signal(sig, signal.SIG_DFL)
