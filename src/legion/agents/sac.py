@@ -266,6 +266,23 @@ class SAC:
         ) - (2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))).sum(-1)
         return torch.tanh(u), logp
 
+    def distribution(
+        self, obs: torch.Tensor, context: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The actor's pre-tanh Gaussian (μ, log σ) of observations in contexts, with its
+        graph (e.g. for a cloning term on the actor)."""
+        with self._autocast():
+            mu, log_std = self._dist(self.inputs(obs, context))
+        return mu.float(), log_std.float()
+
+    def q_values(
+        self, obs: torch.Tensor, context: torch.Tensor | None, action: torch.Tensor
+    ) -> torch.Tensor:
+        """Every online critic's Q(s, a, c), shape (n_critics, B), with its graph."""
+        x = torch.cat([self.inputs(obs, context), action], -1)
+        with self._autocast():
+            return self.critic(x).float().squeeze(-1)
+
     @torch.no_grad()
     def act(
         self, obs: torch.Tensor, context: torch.Tensor | None, deterministic: bool

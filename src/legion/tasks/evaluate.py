@@ -52,6 +52,12 @@ class EvalResult:
     lengths: np.ndarray  # (n_tasks, episodes) int: steps taken
     env_steps: int
     seconds: float
+    discounted: np.ndarray | None = None
+    """(n_tasks, episodes): Σ_t γ^t r_t, with the evaluator's ``discount`` γ (else None)."""
+    first_obs: np.ndarray | None = None
+    """(n_tasks, episodes, obs_dim): each episode's first and last observation (with a
+    ``discount``)."""
+    last_obs: np.ndarray | None = None
 
     @property
     def success_rate(self) -> dict[str, float]:
@@ -84,8 +90,11 @@ class Evaluator:
         noise_seed: int | None = None,
         max_episode_steps: int = DEFAULT_EPISODE_STEPS,
         stop_on_success: bool = True,
+        discount: float | None = None,
         catalogue: Catalogue | None = None,
     ) -> None:
+        """``discount``: also record each episode's discounted return and its first and last
+        observations (for comparing a critic's values with the returns it predicts)."""
         cat = catalogue or load_catalogue()
         self.tasks = tuple(cat.get(t).name for t in tasks)
         self.layouts: dict[str, np.ndarray] | None = None
@@ -108,6 +117,7 @@ class Evaluator:
         self.noise_seed = self.eval_seed if noise_seed is None else int(noise_seed)
         self.max_episode_steps = int(max_episode_steps)
         self.stop_on_success = stop_on_success
+        self.discount = discount
         self.envs: list[TaskEnv] = []
         self.task_index = np.repeat(np.arange(len(self.tasks)), self.episodes)
         for name in self.tasks:
@@ -157,8 +167,10 @@ class Evaluator:
         for i in range(n):
             obs[i] = self._reset(i)
         rngs = self.episode_noise() if noise_dim > 0 else None
+        first = obs.copy()
         success = np.zeros(n, dtype=bool)
         returns = np.zeros(n)
+        discounted = np.zeros(n)
         lengths = np.zeros(n, dtype=np.int64)
         active = np.arange(n)
         env_steps = 0
@@ -181,6 +193,8 @@ class Evaluator:
                 o, r, _, trunc, info = self.envs[i].step(actions[j])
                 obs[i] = o
                 returns[i] += r
+                if self.discount is not None:
+                    discounted[i] += self.discount ** lengths[i] * r
                 lengths[i] += 1
                 if info["success"]:
                     success[i] = True
@@ -189,6 +203,13 @@ class Evaluator:
             env_steps += active.size
             active = active[keep]
         shape = (len(self.tasks), self.episodes)
+        extra = {}
+        if self.discount is not None:
+            extra = dict(
+                discounted=discounted.reshape(shape),
+                first_obs=first.reshape(*shape, -1),
+                last_obs=obs.reshape(*shape, -1),
+            )
         return EvalResult(
             tasks=self.tasks,
             successes=success.reshape(shape),
@@ -196,6 +217,7 @@ class Evaluator:
             lengths=lengths.reshape(shape),
             env_steps=env_steps,
             seconds=time.perf_counter() - t0,
+            **extra,
         )
 
     def close(self) -> None:

@@ -68,6 +68,17 @@ class TrainConfig:
     """Checkpoint at the first episode boundary after every this many env steps (0: never)."""
     log_every: int = 1_000
     """Training statistics are averaged and written every this many env steps."""
+    diagnostics: bool = False
+    """At every task end, measure every seen task's value error, action drift and gradient
+    interference (``legion.train.diagnostics``; ``diagnostics.csv``). It leaves training
+    unchanged."""
+    diagnostic_episodes: int = 5
+    """Evaluation layouts per task on which the value error is measured (episodes run to the
+    time limit)."""
+    diagnostic_states: int = 256
+    """Stored states per task kept at its end to measure later action drift."""
+    diagnostic_batch: int = 256
+    """Transitions per task in each gradient of the interference measurement."""
     device: str = "cpu"
     """Torch device: cpu or cuda."""
     threads: int = 0
@@ -343,6 +354,9 @@ def validate(cfg: TrainConfig) -> None:
         "sac.hidden": cfg.sac.hidden,
         "sac.layers": cfg.sac.layers,
         "sac.policy_delay": cfg.sac.policy_delay,
+        "diagnostic_episodes": cfg.diagnostic_episodes,
+        "diagnostic_states": cfg.diagnostic_states,
+        "diagnostic_batch": cfg.diagnostic_batch,
     }
     for key in ("sac.actor_hidden", "sac.actor_layers"):
         value = getattr(cfg.sac, key.split(".")[1])
@@ -363,6 +377,17 @@ def validate(cfg: TrainConfig) -> None:
             raise LegionError(f"config key {key} must be >= 0, got {value}")
     if cfg.updates_per_step < 0:
         raise LegionError(f"config key updates_per_step must be >= 0, got {cfg.updates_per_step}")
+    if cfg.diagnostics and cfg.mode != "lifelong":
+        raise LegionError(
+            "diagnostics=true measures the tasks of a lifelong stream at its task ends; "
+            f"mode={cfg.mode} has none"
+        )
+    heldout = cfg.eval_protocol == "heldout"
+    if cfg.diagnostics and heldout and cfg.diagnostic_episodes > cfg.eval_layouts:
+        raise LegionError(
+            f"diagnostic_episodes ({cfg.diagnostic_episodes}) must not exceed eval_layouts "
+            f"({cfg.eval_layouts}): they are the first of the evaluation layouts"
+        )
     from legion.agents.networks import STYLES
 
     if cfg.sac.style not in STYLES:

@@ -43,6 +43,7 @@ from legion.tasks.streams import Stream, parse_stream
 from legion.train.checkpoint import CheckpointWriter, latest_checkpoint, load_checkpoint
 from legion.train.clock import TRAIN_CLOCK_VERSION, RunClock, TrainStats
 from legion.train.config import TrainConfig
+from legion.train.diagnostics import Diagnostics
 from legion.train.provenance import close_stretch, git_state, start_stretch
 from legion.train.rundir import RunFolder
 from legion.train.signals import StopRequest, TrainingStopped
@@ -152,6 +153,7 @@ class Learner:
         )
         self.run = RunFolder(run_dir, progress=cfg.progress, tensorboard=cfg.tensorboard)
         self.writer = CheckpointWriter(self.run.path)
+        self.diagnostics = Diagnostics(self) if cfg.diagnostics else None
         self._env_rng_state: dict[str, Any] | None = None
         #: the run's stretches so far (:mod:`legion.train.provenance`); the last one is open
         self.stretches: list[dict[str, Any]] = []
@@ -417,6 +419,8 @@ class Learner:
     def _end_visit(self, bar, visit: TaskVisit) -> None:
         """A visit ends: ``on_task_end``, then the next visit's position and a checkpoint."""
         bar.update(self.pos.global_step - bar.n)
+        if self.diagnostics is not None:
+            self.diagnostics.measure(visit)
         self.method.on_task_end(visit)
         self.pos.visit += 1
         self.pos.step = 0
@@ -499,6 +503,8 @@ class Learner:
             **self._device_rng_state(),
             "stats": stats,
         }
+        if self.diagnostics is not None:
+            tensors["diagnostics"] = self.diagnostics.state_dict()
         state = {
             "position": dataclasses.asdict(self.pos),
             "rng": self.rng.bit_generator.state,
@@ -548,6 +554,8 @@ class Learner:
         self.update_debt = state["update_debt"]
         self.n_updates = state["n_updates"]
         self.stats.load(tensors["stats"], state["stat_steps"])
+        if self.diagnostics is not None and "diagnostics" in tensors:
+            self.diagnostics.load_state_dict(tensors["diagnostics"], self.pos.global_step)
         self.clock.train_seconds = state["train_seconds"]
         self.clock.eval_seconds = state["eval_seconds"]
         # runs checkpointed before stretches were recorded start their record here

@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from legion.agents.cloning import CloneMemory, cloning_losses, snapshot_outputs
 from legion.agents.legion.config import Z_MODES, LegionConfig
 from legion.agents.legion.model import UpstreamModel, gaussian_log_scores
 from legion.agents.legion.record import KnowledgeRecord, summarize_refit
@@ -69,6 +70,8 @@ class Legion(Method):
         self.z_mode_rows: list[dict[str, Any]] = []
         self.loops: list[dict[str, Any]] = []
         self.last_refit: dict[str, Any] | None = None
+        self.memory: CloneMemory | None = None
+        self._current_components = torch.zeros(0, dtype=torch.long)
 
     # ------------------------------------------------------------------ construction
 
@@ -109,6 +112,16 @@ class Legion(Method):
             sac.add_parameters(self.model.encoder_parameters())
         self._stats = torch.zeros(6, device=self.device)
         self._n_stats = 0
+        if cfg.cloning:
+            self.memory = CloneMemory(
+                self.n_tasks,
+                cfg.clone_samples,
+                sac.obs_dim,
+                sac.action_dim,
+                device=self.device,
+                seed=[int(learner.cfg.seed), 1],
+            )
+        self._current_components = torch.zeros(0, dtype=torch.long, device=self.device)
 
     def _side_table(self, learner: LearnerView) -> torch.Tensor:
         cfg = self.cfg
@@ -147,6 +160,17 @@ class Legion(Method):
             "eval_z_mode": cfg.eval_z_mode,
             "detach_z": cfg.detach_z,
             "upstream_parameters": n_params,
+            "cloning": (
+                {
+                    "actor_weight": cfg.clone_weight,
+                    "critic_weight": cfg.clone_critic_weight,
+                    "samples_per_task": cfg.clone_samples,
+                    "batch_size": cfg.clone_batch_size,
+                    "index": cfg.clone_index,
+                }
+                if cfg.cloning
+                else None
+            ),
         }
 
     # ------------------------------------------------------------------ context
@@ -249,6 +273,8 @@ class Legion(Method):
     def on_task_start(self, visit: TaskVisit) -> None:
         self.optimizer = self._make_optimizer()
         self.schedule.start_task()
+        if self.memory is not None and self.cfg.clone_index == "component":
+            self._place_current_task(visit)
 
     def after_update(self, batch: TorchBatch) -> None:
         learner = self.learner
@@ -364,6 +390,9 @@ class Legion(Method):
         else:
             self.dpmm.partial_fit(z, batch="buffer")
         self._cache_components()
+        if self.memory is not None:
+            cur = self._visit().index
+            self._current_components = self._components_of(z[task == cur])
         self.n_refits += 1
         seconds = time.perf_counter() - t0
         visit = self._visit()
@@ -424,12 +453,84 @@ class Legion(Method):
         log_w = torch.as_tensor(np.log(self.dpmm.weights_), dtype=torch.float32).to(self.device)
         self._components = (means, covs, log_w)
 
+    # ------------------------------------------------------------------ cloning
+
+    def _clone_z_mode(self) -> str:
+        """z of the stored states on both sides of the cloning term: the evaluation's z mode
+        when it is deterministic, else the encoder's mean (so that the targets are fixed)."""
+        return self.cfg.eval_z_mode if self.cfg.eval_z_mode != "sample" else "mean"
+
+    def _components_of(self, z: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """The knowledge-space components holding at least 10 % of these latents (indices
+        into the cached components; empty before the first fit or without latents)."""
+        empty = torch.zeros(0, dtype=torch.long, device=self.device)
+        if self._components is None or len(z) == 0:
+            return empty
+        z = torch.as_tensor(z, dtype=torch.float32, device=self.device)
+        k = self.component_index(z)
+        share = torch.bincount(k, minlength=self._components[0].shape[0]).float() / len(k)
+        return torch.nonzero(share >= 0.1).flatten()
+
+    @torch.no_grad()
+    def _place_current_task(self, visit: TaskVisit) -> None:
+        """The components a task occupies when its visit begins: those of its stored
+        transitions (a task seen before), else none until its first fit."""
+        assert self.learner is not None
+        self._current_components = self._components_of([])
+        have = self.learner.buffer.task_counts().get(visit.index, 0)
+        if self._components is None or have == 0:
+            return
+        b = self.learner.buffer.sample_uniform(min(have, 512), tasks=[visit.index])
+        obs = torch.as_tensor(b.obs, device=self.device)
+        tid = torch.full((len(obs),), visit.index, dtype=torch.long, device=self.device)
+        self._current_components = self._components_of(self.latent(obs, tid, "mean"))
+
+    @torch.no_grad()
+    def keep_for_cloning(self, visit: TaskVisit) -> None:
+        """At a task's end: up to ``clone_samples`` of its stored states, with the actor's and
+        critics' outputs on them now, become the task's cloning targets."""
+        learner = self.learner
+        assert learner is not None and self.memory is not None
+        have = learner.buffer.task_counts().get(visit.index, 0)
+        if have == 0:
+            return
+        n = min(self.cfg.clone_samples, have)
+        b = learner.buffer.sample_uniform(n, tasks=[visit.index], replace=False)
+        obs = torch.as_tensor(b.obs, device=self.device)
+        action = torch.as_tensor(b.action, device=self.device)
+        tid = torch.full((n,), visit.index, dtype=torch.long, device=self.device)
+        z = self.latent(obs, tid, self._clone_z_mode())
+        mu, log_std, q = snapshot_outputs(learner.sac, obs, z, action)
+        self.memory.store(visit.index, obs, action, mu, log_std, q)
+        learner.run.log(f"cloning: kept {n:,} states of {visit.task!r} with their targets")
+
+    def auxiliary_loss(self, batch: TorchBatch) -> torch.Tensor | None:
+        """The cloning terms on stored states of earlier tasks (None when cloning is off or
+        nothing is stored yet)."""
+        if self.memory is None:
+            return None
+        cfg = self.cfg
+        rows = self.memory.sample(cfg.clone_batch_size, exclude=self._visit().index)
+        if rows is None:
+            return None
+        with torch.no_grad():
+            z = self.latent(rows.obs, rows.task, self._clone_z_mode())
+        weight = None
+        if cfg.clone_index == "component" and len(self._current_components):
+            weight = ~torch.isin(self.component_index(z), self._current_components)
+        actor_term, critic_term = cloning_losses(
+            self.learner.sac, rows, z, weight, critic=cfg.clone_critic_weight > 0
+        )
+        return cfg.clone_weight * actor_term + cfg.clone_critic_weight * critic_term
+
     # ------------------------------------------------------------------ task ends
 
     def on_task_end(self, visit: TaskVisit) -> None:
         learner = self.learner
         assert learner is not None
         self._flush_upstream(learner.pos.global_step)
+        if self.memory is not None:
+            self.keep_for_cloning(visit)
         if self.cfg.compare_z_modes:
             self.compare_z_modes(visit)
         last_of_loop = max(i for i, v in enumerate(learner.schedule) if v.loop == visit.loop)
@@ -522,6 +623,8 @@ class Legion(Method):
             "z_mode_rows": [dict(r) for r in self.z_mode_rows],
             "loops": [dict(r) for r in self.loops],
             "last_refit": None if self.last_refit is None else dict(self.last_refit),
+            "clone": None if self.memory is None else self.memory.state_dict(),
+            "current_components": self._current_components.clone(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -540,6 +643,10 @@ class Legion(Method):
         self.z_mode_rows = [dict(r) for r in state["z_mode_rows"]]
         self.loops = [dict(r) for r in state["loops"]]
         self.last_refit = state["last_refit"]
+        if self.memory is not None and state.get("clone") is not None:
+            self.memory.load_state_dict(state["clone"])
+        if "current_components" in state:
+            self._current_components = state["current_components"].to(self.device)
         self._trim_files(int(s["step"]))
 
     def _trim_files(self, step: int) -> None:

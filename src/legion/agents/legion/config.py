@@ -21,6 +21,7 @@ TASK_INPUTS = ("language", "onehot")
 EMBED_REDUCTIONS = ("sum", "mean")
 MEMO_KEYS = ("task", "refit")
 OBS_NORMS = ("workspace", "running", "none")
+CLONE_INDEXES = ("task", "component")
 
 
 @dataclass
@@ -100,6 +101,23 @@ class LegionConfig:
     """Ablation: soft (eq. (11), responsibilities p_ik) or hard (the most responsible component)."""
     task_input: str = "language"
     """Ablation: side information is the task's language embedding or a one-hot task id."""
+    clone_weight: float = 0.0
+    """λ_π of behaviour cloning (:mod:`legion.agents.cloning`, the ClonEx-SAC mechanism of
+    Wołczyk et al. 2022): at every task end the actor's outputs on ``clone_samples`` of the
+    task's states are kept; later updates add λ_π·KL(old ‖ current) on a minibatch of the
+    stored states of earlier tasks. 0 (the paper) switches it off."""
+    clone_critic_weight: float = 0.0
+    """λ_Q: the same for the critics, an MSE to their stored Q(s, a) (ClonEx's
+    ``regularize_critic``, a distillation of the old critic); 0 switches it off."""
+    clone_samples: int = 10_000
+    """States kept per task for cloning, drawn from the replay buffer when the task ends."""
+    clone_batch_size: int = 128
+    """Stored states per update in the cloning terms."""
+    clone_index: str = "component"
+    """Which stored states are cloned while a task is learned: task (those of every other
+    task, ClonEx) or component (of those, only the ones whose latent falls outside the
+    knowledge-space components the current task occupies, so that a task that shares a
+    component with an earlier one may change it; the task rule before the first fit)."""
     dpmm: DPMMConfig = field(default_factory=DPMMConfig)
 
     def __post_init__(self) -> None:
@@ -113,6 +131,7 @@ class LegionConfig:
             "embed_reduction": (self.embed_reduction, EMBED_REDUCTIONS),
             "memo": (self.memo, MEMO_KEYS),
             "obs_norm": (self.obs_norm, OBS_NORMS),
+            "clone_index": (self.clone_index, CLONE_INDEXES),
         }
         for key, (value, valid) in choices.items():
             if value not in valid:
@@ -129,6 +148,8 @@ class LegionConfig:
             "refit_every": self.refit_every,
             "refit_samples": self.refit_samples,
             "refit_min_points": self.refit_min_points,
+            "clone_samples": self.clone_samples,
+            "clone_batch_size": self.clone_batch_size,
         }
         for key, value in positive.items():
             if value < 1:
@@ -140,6 +161,8 @@ class LegionConfig:
             "dyn_weight": self.dyn_weight,
             "embed_weight": self.embed_weight,
             "kl_weight": self.kl_weight,
+            "clone_weight": self.clone_weight,
+            "clone_critic_weight": self.clone_critic_weight,
         }.items():
             if value < 0:
                 raise LegionError(f"config key legion.{key} must be >= 0, got {value}")
@@ -164,6 +187,11 @@ class LegionConfig:
     def uses_side_input(self) -> bool:
         """Whether the encoder sees the side information (language or one-hot)."""
         return self.language
+
+    @property
+    def cloning(self) -> bool:
+        """Whether either cloning term is on."""
+        return self.clone_weight > 0 or self.clone_critic_weight > 0
 
     @property
     def uses_language_decoder(self) -> bool:
