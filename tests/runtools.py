@@ -12,6 +12,25 @@ from pathlib import Path
 
 LEGION = [sys.executable, "-m", "legion.cli"]
 
+
+def slow_but(values, keep, ids=None):
+    """Parameters of a test family: ``keep`` in the default suite, every other one marked slow
+    (``make test-slow``), so that each family runs once in CI's budget and whole elsewhere."""
+    import pytest
+
+    out = []
+    for i, v in enumerate(values):
+        marks = () if v == keep else (pytest.mark.slow,)
+        out.append(
+            pytest.param(
+                *v if isinstance(v, tuple) else (v,),
+                marks=marks,
+                id=None if ids is None else ids[i],
+            )
+        )
+    return out
+
+
 #: A very small stream on the smoke preset: two tasks, 600 steps each, checkpoints every 300,
 #: tiny networks, one thread.
 TINY = [

@@ -15,7 +15,7 @@ from legion.report.runs import group_runs, load_runs
 from legion.train.config import resolve_config
 from legion.train.lifelong import Learner
 from legion.train.rundir import CSV_FILES
-from runtools import assert_same_curves, legion, read_csv, report_rows
+from runtools import assert_same_curves, legion, read_csv, report_rows, slow_but
 
 AGENTS = ["finetune", "l2", "ewc", "packnet", "agem", "reservoir", "perfect-memory"]
 
@@ -81,7 +81,7 @@ def test_every_baseline_runs_a_smoke_stream_and_writes_a_run_folder(runs, agent)
     assert "method" in state
 
 
-@pytest.mark.parametrize("agent", AGENTS)
+@pytest.mark.parametrize("agent", slow_but(AGENTS, "packnet"))
 def test_resume_after_sigkill_mid_task_continues_bit_for_bit(tmp_path, runs, agent):
     reference, _, _ = runs(agent)
     out = tmp_path / agent

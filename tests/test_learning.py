@@ -22,6 +22,7 @@ THRESHOLD = 0.5
 EPISODES = 20
 
 
+@pytest.mark.slow  # a 15k-step learning check, about 4 min
 def test_sac_learns_reach(tmp_path):
     cfg = resolve_config(
         "quick",

@@ -12,7 +12,7 @@ import pytest
 from legion.knowledge import DPMM
 from legion.train.config import resolve_config
 from legion.train.lifelong import Learner
-from runtools import kill_after_checkpoint, legion, read_csv
+from runtools import kill_after_checkpoint, legion, read_csv, slow_but
 
 QUIET = ["threads=1", "progress=false", "tensorboard=false"]
 
@@ -175,7 +175,7 @@ ABLATIONS = {
 }
 
 
-@pytest.mark.parametrize("switch", list(ABLATIONS))
+@pytest.mark.parametrize("switch", slow_but(list(ABLATIONS), "knowledge_space=false"))
 def test_every_ablation_runs_and_records_what_was_off(tmp_path, switch):
     out = tmp_path / "run"
     cfg = resolve_config("smoke", TINY + [f"legion.{switch}"])
@@ -255,6 +255,8 @@ def run_files(run):
     return files
 
 
+# the loop's SIGKILL resume stays in test_train; LEGION's in the recipe and cloning tests
+@pytest.mark.slow
 def test_resume_after_sigkill_continues_bit_for_bit(tmp_path):
     ref = tmp_path / "ref"
     legion(*train_args(ref))

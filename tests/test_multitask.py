@@ -19,7 +19,14 @@ from legion.report.runs import group_runs, load_runs
 from legion.train.config import resolve_config
 from legion.train.lifelong import TrainingStopped, make_learner
 from legion.train.multitask import ALL_TASKS, MultitaskLearner
-from runtools import assert_same_curves, legion, read_csv, report_rows, signal_at_step
+from runtools import (
+    assert_same_curves,
+    legion,
+    read_csv,
+    report_rows,
+    signal_at_step,
+    slow_but,
+)
 
 OBS, N_TASKS, EMB, ACT = 5, 3, 8, 4
 AGENTS = ["mtsac", "film", "care", "legion"]
@@ -244,7 +251,7 @@ def test_multitask_batches_draw_both_tasks_about_equally(runs):
     assert shares.shape[1] == 2 and abs(shares.mean(0)[0] - 0.5) < 0.05
 
 
-@pytest.mark.parametrize("agent", AGENTS)
+@pytest.mark.parametrize("agent", slow_but(AGENTS, "legion"))
 def test_multitask_resume_after_sigkill_continues_bit_for_bit(tmp_path, runs, agent):
     reference, _, _ = runs(agent)
     out = tmp_path / agent

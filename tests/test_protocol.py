@@ -21,6 +21,7 @@ from runtools import TINY, kill_after_checkpoint, legion
 TASKS = ["reach", "push", "drawer-close"]
 
 
+@pytest.mark.slow  # about 20 s of subprocesses
 def test_heldout_layouts_are_the_same_for_every_seed_and_process_and_not_the_training_ones():
     here = layout_table(TASKS, 5)
     code = (
@@ -120,6 +121,7 @@ def test_evaluation_noise_is_seeded_per_task_and_layout():
     assert not np.allclose(first[0][("push", 0)][0], first[0][("push", 1)][0])
 
 
+@pytest.mark.slow  # about 30 s
 def test_a_run_records_its_protocol_layouts_and_stretches(tmp_path):
     """A run killed after its checkpoint at step 600 and resumed on two threads: the summary
     names the protocol and the commit, the layouts file holds the vectors, and the two
@@ -150,6 +152,7 @@ def test_a_run_records_its_protocol_layouts_and_stretches(tmp_path):
     )
 
 
+@pytest.mark.slow  # all 50 tasks, about 25 s a mode
 @pytest.mark.parametrize("mode", ["fixed", "random"])
 def test_gymnasium_checker_passes_on_every_task(mode):
     """Gymnasium's own checker on all 50 tasks; the only warnings allowed are about the

@@ -24,7 +24,7 @@ from legion.train.config import resolve_config
 from legion.train.lifelong import TrainingStopped, make_learner
 from legion.train.recipes import RECIPES as NAMED
 from legion.train.recipes import override_text
-from runtools import read_csv, signal_at_step, training_rows
+from runtools import read_csv, signal_at_step, slow_but, training_rows
 from sactools import batch, grads_of
 
 #: Each recipe as ``sac.`` settings; every one of them is exercised below.
@@ -275,7 +275,7 @@ def test_every_recipe_runs_a_smoke_stream_under_every_method(tmp_path, recipe, a
     assert len(rows) > 1
 
 
-@pytest.mark.parametrize("recipe", ["simba", "crossq", "resets"])
+@pytest.mark.parametrize("recipe", slow_but(["simba", "crossq", "resets"], "crossq"))
 def test_a_recipe_run_stopped_by_sigterm_resumes_bit_for_bit(tmp_path, monkeypatch, recipe):
     cfg = resolve_config("smoke", SMOKE + overrides(recipe) + ["agent=legion"])
     reference = tmp_path / "reference"

@@ -131,6 +131,7 @@ def test_ray_retries_resume_a_trial_that_keeps_crashing(tmp_path, monkeypatch):
     assert attempts >= 3
 
 
+@pytest.mark.slow  # about 30 s; a Ray sweep stays in the default suite
 def test_submitit_runs_the_array_and_a_preempted_trial_resumes(tmp_path):
     spec = spec_of({"agent": ["finetune"], "seed": [0]})
     reference = tmp_path / "reference"

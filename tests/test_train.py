@@ -22,6 +22,7 @@ from runtools import (
     read_csv,
     signal_after_checkpoint,
     signal_at_step,
+    slow_but,
 )
 from runtools import training_rows as train_rows
 
@@ -116,7 +117,7 @@ class NoReset(Recorder):
     reset_optimizer = False
 
 
-@pytest.mark.parametrize("method", [Recorder, NoReset])
+@pytest.mark.parametrize("method", slow_but([Recorder, NoReset], Recorder))
 def test_optimizer_is_recreated_exactly_at_task_switches(tmp_path, method, monkeypatch):
     monkeypatch.setitem(METHODS, method.name, method)
     learner = Learner(tiny(f"agent={method.name}", "checkpoint_every=0"), tmp_path / "r")
@@ -158,6 +159,7 @@ class Crash(Exception):
     pass
 
 
+@pytest.mark.slow  # about 20 s
 def test_training_time_excludes_evaluation_and_survives_a_mid_task_resume(tmp_path, monkeypatch):
     out = tmp_path / "r"
     learner = Learner(tiny(), out)
@@ -238,6 +240,7 @@ def test_resume_after_sigkill_mid_task_gives_identical_curves(tmp_path, referenc
     assert read_csv(out / "episodes.csv") == read_csv(reference_run / "episodes.csv")
 
 
+@pytest.mark.slow  # the same stop path as SIGTERM, which stays
 def test_ctrl_c_stops_training_after_a_checkpoint_and_says_how_to_resume(tmp_path, reference_run):
     out = tmp_path / "run"
     code, err = signal_after_checkpoint(train_args(out), out, "step-000000000300", signal.SIGINT)
@@ -257,12 +260,19 @@ def test_ctrl_c_stops_training_after_a_checkpoint_and_says_how_to_resume(tmp_pat
 @pytest.mark.parametrize(
     "extra, at, stop",
     [
-        ([], 320, 450),  # mid-episode: the episode ends at 450, no regular checkpoint there
-        ([], 460, 600),  # in a visit's last episode: stops at the visit's end
+        # mid-episode: the episode ends at 450, no regular checkpoint there
+        pytest.param([], 320, 450, id="mid-episode"),
+        # in a visit's last episode: stops at the visit's end
+        pytest.param([], 460, 600, id="last-episode", marks=pytest.mark.slow),
         # training statistics and update debt under way at the stop
-        (["log_every=200", "updates_per_step=0.5"], 320, 450),
+        pytest.param(
+            ["log_every=200", "updates_per_step=0.5"],
+            320,
+            450,
+            id="stats-and-debt",
+            marks=pytest.mark.slow,
+        ),
     ],
-    ids=["mid-episode", "last-episode", "stats-and-debt"],
 )
 def test_sigterm_stops_at_the_end_of_the_episode_and_resume_is_exact(
     tmp_path, reference_run, monkeypatch, extra, at, stop
@@ -286,6 +296,7 @@ def test_sigterm_stops_at_the_end_of_the_episode_and_resume_is_exact(
     assert read_csv(out / "episodes.csv") == read_csv(reference / "episodes.csv")
 
 
+@pytest.mark.slow  # the mid-task SIGKILL test stays in the default suite
 def test_resume_after_sigkill_mid_checkpoint_write(tmp_path, reference_run):
     out = tmp_path / "run"
     # die while writing the 3rd checkpoint (step 900, mid-task 2)
