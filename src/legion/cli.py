@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "legion.language.cli",
     "legion.train.cli",
     "legion.sweep.cli",
+    "legion.reproduce.cli",
     "legion.metrics.cli",
     "legion.report.cli",
     "legion.knowledge.cli",

@@ -17,6 +17,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("spec", metavar="SPEC.yaml|status", help="a sweep spec, or 'status'")
     p.add_argument("folder", nargs="?", help="with status: the sweep folder")
     p.add_argument("--out", help="the sweep folder (default runs/sweeps/NAME)")
+    add_backend_arguments(p)
+    p.add_argument("--dry-run", action="store_true", help="print the trials, run nothing")
+    p.set_defaults(func=_sweep)
+
+
+def add_backend_arguments(p: argparse.ArgumentParser) -> None:
+    """The engine options of every command that runs a sweep."""
     p.add_argument("--backend", choices=["local", "ray", "slurm"], default="local")
     p.add_argument("--jobs", type=int, help="local: trials at a time (default cores/threads)")
     p.add_argument("--address", help="ray: an existing cluster's address (default: local)")
@@ -24,8 +31,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--partition", help="slurm: the partition")
     p.add_argument("--timeout-min", type=int, default=24 * 60, help="slurm: time limit")
     p.add_argument("--cluster", help="slurm: submitit's cluster ('local' runs on this machine)")
-    p.add_argument("--dry-run", action="store_true", help="print the trials, run nothing")
-    p.set_defaults(func=_sweep)
 
 
 def _sweep(args: argparse.Namespace) -> int:
@@ -45,11 +50,12 @@ def _sweep(args: argparse.Namespace) -> int:
         for trial in spec.trials(root):
             print(" ".join(["legion", *trial_argv(spec, trial)[3:]]))
         return 0
-    result = run_sweep(spec, root, _backend(args, root))
+    result = run_sweep(spec, root, backend_from_args(args, root))
     return 0 if all(c == 0 for c in result["codes"].values()) else 1
 
 
-def _backend(args: argparse.Namespace, root: Path):
+def backend_from_args(args: argparse.Namespace, root: Path):
+    """The backend the engine options name."""
     from legion.sweep.backends import LocalBackend, RayBackend, SlurmBackend
 
     if args.backend == "ray":

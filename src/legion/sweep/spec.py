@@ -9,11 +9,15 @@ trial, read from YAML.
       agent: [legion, finetune, packnet]
       seed: [0, 1, 2]
     overrides: [eval_every=5000]  # applied to every trial (before the grid's values)
+    variants:                   # optional: one more axis of the grid, of named override sets
+      full: []
+      hard-assignment: [legion.assignment=hard]
     resources: {threads: 1, gpus: 0}
 
 A grid key is any key ``legion train`` takes (``agent``, ``seed``, ``stream``, ``recipe``,
 ``legion.detach_z``, ...). Each trial is an ordinary run folder named from its cell,
-``agent-legion_seed-0``, under the sweep folder's ``trials/``.
+``agent-legion_seed-0``, under the sweep folder's ``trials/``; a variant adds
+``variant-NAME`` (first) to the name and its overrides to the trial's.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ import yaml
 from legion.errors import LegionError
 from legion.train.recipes import override_text
 
-KEYS = {"name", "preset", "grid", "overrides", "resources"}
+KEYS = {"name", "preset", "grid", "overrides", "variants", "resources"}
 RESOURCES = {"threads", "gpus"}
 
 
@@ -40,9 +44,12 @@ class Trial:
     name: str
     settings: tuple[tuple[str, str], ...]
     out: Path
+    extra: tuple[str, ...] = ()
+    """The overrides of the trial's variant (its ``variant`` setting names it)."""
 
     def overrides(self) -> list[str]:
-        return [f"{k}={v}" for k, v in self.settings]
+        keys = [f"{k}={v}" for k, v in self.settings if k != "variant"]
+        return [*self.extra, *keys]
 
 
 @dataclass
@@ -53,15 +60,20 @@ class SweepSpec:
     overrides: list[str] = field(default_factory=list)
     threads: int = 1
     gpus: float = 0.0
+    variants: dict[str, list[str]] = field(default_factory=dict)
 
     def trials(self, root: Path) -> list[Trial]:
-        """Every cell, in grid order (the last key varies fastest)."""
+        """Every cell, in grid order (the variant varies slowest, the last key fastest)."""
         keys = list(self.grid)
+        variants = list(self.variants.items()) or [(None, [])]
         out = []
-        for values in itertools.product(*(self.grid[k] for k in keys)):
-            settings = tuple((k, override_text(v)) for k, v in zip(keys, values))
-            name = "_".join(f"{_slug(k)}-{_slug(v)}" for k, v in settings) or "trial"
-            out.append(Trial(name, settings, Path(root) / "trials" / name))
+        for variant, extra in variants:
+            for values in itertools.product(*(self.grid[k] for k in keys)):
+                settings = tuple((k, override_text(v)) for k, v in zip(keys, values))
+                if variant is not None:
+                    settings = (("variant", str(variant)), *settings)
+                name = "_".join(f"{_slug(k)}-{_slug(v)}" for k, v in settings) or "trial"
+                out.append(Trial(name, settings, Path(root) / "trials" / name, tuple(extra)))
         names = [t.name for t in out]
         if len(set(names)) != len(names):
             raise LegionError("two cells of the grid have the same name; make the values distinct")
@@ -73,6 +85,7 @@ class SweepSpec:
             "preset": self.preset,
             "grid": self.grid,
             "overrides": self.overrides,
+            **({"variants": self.variants} if self.variants else {}),
             "resources": {"threads": self.threads, "gpus": self.gpus},
         }
 
@@ -114,6 +127,14 @@ def parse_spec(data: Any, source: str = "spec") -> SweepSpec:
         isinstance(o, str) and "=" in o for o in overrides
     ):
         raise bad("overrides must be a list of key=value strings")
+    variants = data.get("variants") or {}
+    if not isinstance(variants, dict) or not all(
+        isinstance(v, list) and all(isinstance(o, str) and "=" in o for o in v)
+        for v in variants.values()
+    ):
+        raise bad("variants must map each name to a list of key=value strings")
+    if "variant" in grid:
+        raise bad("'variant' is the variants' axis; it cannot also be a grid key")
     resources = data.get("resources") or {}
     if not isinstance(resources, dict) or set(resources) - RESOURCES:
         raise bad(f"resources takes {sorted(RESOURCES)}")
@@ -127,6 +148,7 @@ def parse_spec(data: Any, source: str = "spec") -> SweepSpec:
         overrides=list(overrides),
         threads=threads,
         gpus=float(resources.get("gpus", 0)),
+        variants={str(k): list(v) for k, v in variants.items()},
     )
     _check_settings(spec, bad)
     return spec

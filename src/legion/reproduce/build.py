@@ -1,0 +1,169 @@
+"""From a recipe's gathered summaries to its report, and its compute plan before it runs.
+
+* :func:`build` — the experiment's tables and headline (``legion.reproduce.experiments``)
+  on top of the ordinary ``legion report`` of the same summaries, written into
+  ``docs/results/NAME/`` as ``report.html``, ``report.md``, ``figures/`` and
+  ``headline.json``. Only the committed summaries are read, so it rebuilds without training.
+* :func:`plan` — every trial's env steps and the CPU-hours they cost at the seconds per env
+  step measured by committed summaries of the same method and network size (named in the
+  plan), so that a recipe's cost is known, and cut, before it starts.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import shutil
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from legion.atomic import atomic_write_json
+from legion.errors import LegionError
+from legion.report.tables import Table
+from legion.reproduce.experiments import (
+    HEADLINE_HEADER,
+    Entry,
+    Experiment,
+    HeadlineRow,
+)
+
+
+def load_entries(results: Path) -> list[Entry]:
+    """The finished trials of a gathered sweep (``index.json`` and the summaries beside it)."""
+    index_file = Path(results) / "index.json"
+    if not index_file.is_file():
+        raise LegionError(f"{results}: no index.json (gather a sweep into it first)")
+    index = json.loads(index_file.read_text())
+    out = []
+    for t in index["trials"]:
+        if t.get("summary"):
+            summary = json.loads((Path(results) / t["summary"]).read_text())
+            out.append(Entry(dict(t["settings"]), summary))
+    return out
+
+
+def summary_files(results: Path) -> list[Path]:
+    index = json.loads((Path(results) / "index.json").read_text())
+    return [Path(results) / t["summary"] for t in index["trials"] if t.get("summary")]
+
+
+def headline_table(rows: list[HeadlineRow]) -> Table:
+    return Table(
+        "Against the paper",
+        HEADLINE_HEADER,
+        [r.cells() for r in rows],
+        "reproduced: the paper's value lies inside our 95 % interval (at the paper's scale); "
+        "not comparable: another stream or budget.",
+    )
+
+
+def build(
+    experiment: Experiment, scale: str, results: Path, out: Path, command: str
+) -> dict[str, Path]:
+    """Write the experiment's report from the summaries in ``results`` into ``out``."""
+    from legion.report.build import ReportOptions, make_report
+    from legion.report.render import Section, write_report
+    from legion.report.runs import load_runs
+
+    entries = load_entries(results)
+    if not entries:
+        raise LegionError(f"{results}: no finished trial to build {experiment.name} from")
+    rows = experiment.headline(entries, scale)
+    tables = [headline_table(rows), *experiment.tables(entries)]
+    options = ReportOptions(
+        tsne_snapshots=0,
+        progress=False,
+        title=f"{experiment.title} ({experiment.name}, {scale} scale)",
+        reference=experiment.reference,
+    )
+    report = make_report(load_runs(summary_files(results)), options)
+    spec = experiment.spec(scale)
+    report.sections.insert(
+        0,
+        Section(
+            experiment.title,
+            [
+                f"Paper: {experiment.paper}",
+                f"Measured: {len(entries)} finished trial(s) of the sweep {spec.name} (preset "
+                f"{spec.preset}); rebuilt with `{command}`.",
+                *experiment.notes,
+            ],
+            tables=tables,
+        ),
+    )
+    written = write_report(report, Path(out))
+    head = Path(out) / "headline.json"
+    atomic_write_json(
+        head, {"experiment": experiment.name, "scale": scale, "rows": [asdict(r) for r in rows]}
+    )
+    return {**written, "headline": head}
+
+
+def copy_results(sweep_results: Path, results: Path) -> None:
+    """The gathered summaries and index of a sweep, copied to where they are committed."""
+    results.mkdir(parents=True, exist_ok=True)
+    for f in Path(sweep_results).glob("*.json"):
+        shutil.copyfile(f, results / f.name)
+
+
+# ---------------------------------------------------------------------- the plan
+
+
+def _shape(cfg: dict[str, Any]) -> tuple:
+    """What the seconds per env step depend on most: method, mode, networks, evaluation."""
+    sac = cfg.get("sac", {})
+    return (
+        cfg.get("agent"),
+        cfg.get("mode", "lifelong"),
+        sac.get("hidden"),
+        sac.get("layers"),
+        cfg.get("eval_protocol", "training"),
+    )
+
+
+def measured_costs(roots: list[str]) -> dict[tuple, tuple[float, list[str]]]:
+    """Median (training + evaluation) seconds per env step of committed run summaries, by
+    :func:`_shape`, and the files behind each."""
+    found: dict[tuple, list[tuple[float, str]]] = {}
+    for root in roots:
+        for f in sorted(glob.glob(str(Path(root) / "**" / "*.json"), recursive=True)):
+            try:
+                d = json.loads(Path(f).read_text())
+                cfg = d["config"]["config"]
+                s = (d["train_seconds"] + d["eval_seconds"]) / d["global_step"]
+            except (KeyError, TypeError, ValueError, ZeroDivisionError, json.JSONDecodeError):
+                continue
+            found.setdefault(_shape(cfg), []).append((float(s), f))
+    return {k: (float(np.median([s for s, _ in v])), [f for _, f in v]) for k, v in found.items()}
+
+
+def plan(experiment: Experiment, scale: str, roots: list[str]) -> tuple[list[list[str]], str]:
+    """One row per trial: name, env steps, seconds per step (measured), CPU-hours; and a
+    closing line with the total."""
+    from legion.tasks.streams import parse_stream
+    from legion.train.config import resolve_config
+
+    spec = experiment.spec(scale)
+    costs = measured_costs(roots)
+    rows, total, unknown = [], 0.0, 0
+    for trial in spec.trials(Path(".")):
+        cfg = resolve_config(spec.preset, spec.overrides + trial.overrides())
+        stream = parse_stream(cfg.stream, cfg.steps_per_task, cfg.loops or None, cfg.seed)
+        steps = stream.total_steps
+        if cfg.mode == "multitask":
+            steps = cfg.steps_per_task * len(stream.unique_tasks)
+        cost = costs.get(_shape(cfg.to_dict()))
+        if cost is None:
+            unknown += 1
+            rows.append([trial.name, f"{steps:,}", "not measured", "?"])
+            continue
+        hours = steps * cost[0] * spec.threads / 3600
+        total += hours
+        rows.append([trial.name, f"{steps:,}", f"{cost[0] * 1000:.1f} ms", f"{hours:.2f}"])
+    line = f"{len(rows)} trials, {total:.1f} CPU-hours measured"
+    if unknown:
+        line += f" + {unknown} trial(s) whose method and size no committed summary has timed"
+    return rows, line

@@ -1,0 +1,77 @@
+"""``legion reproduce NAME [--scale cpu|paper] [--plan | --dry-run | --build-only]``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from legion.sweep.cli import add_backend_arguments
+
+    p = sub.add_parser(
+        "reproduce",
+        help="run one of the paper's experiments (a sweep) and build its tables and report",
+        description="Run the experiment's sweep at the chosen scale (finished trials are "
+        "skipped, interrupted ones resume), copy its summaries to results/reproduce/NAME-SCALE "
+        "and build docs/results/NAME/ from them. --plan prints the CPU-hours first; "
+        "--build-only rebuilds the report from committed summaries without training.",
+    )
+    p.add_argument(
+        "name", nargs="?", help="main, orders, fewshot, loop-twice, ablations, multitask"
+    )
+    p.add_argument("--scale", choices=["cpu", "paper"], default="cpu")
+    p.add_argument("--list", action="store_true", help="list the experiments")
+    p.add_argument("--plan", action="store_true", help="print every trial's cost, run nothing")
+    p.add_argument("--dry-run", action="store_true", help="print the trials' commands")
+    p.add_argument("--build-only", action="store_true", help="only rebuild the report")
+    p.add_argument("--out", help="the sweep folder (default runs/reproduce/NAME-SCALE)")
+    p.add_argument("--results", help="the summaries' folder (default results/reproduce/NAME-SCALE)")
+    p.add_argument("--docs", help="the report's folder (default docs/results/NAME[-paper])")
+    add_backend_arguments(p)
+    p.set_defaults(func=_reproduce)
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from legion.errors import LegionError
+    from legion.reproduce.build import build, copy_results, plan
+    from legion.reproduce.experiments import EXPERIMENTS, get_experiment
+    from legion.sweep.cli import backend_from_args
+    from legion.sweep.run import run_sweep
+    from legion.sweep.trials import trial_argv
+
+    if args.list or not args.name:
+        for e in EXPERIMENTS.values():
+            print(f"{e.name:<11} {e.title}: {e.paper}")
+        return 0
+    exp = get_experiment(args.name)
+    spec = exp.spec(args.scale)
+    tag = f"{exp.name}-{args.scale}"
+    root = Path(args.out or f"runs/reproduce/{tag}")
+    results = Path(args.results or f"results/reproduce/{tag}")
+    docs = Path(args.docs or f"docs/results/{exp.name}" + ("" if args.scale == "cpu" else "-paper"))
+    command = f"legion reproduce {exp.name} --scale {args.scale} --build-only"
+    if args.plan:
+        rows, total = plan(exp, args.scale, ["results"])
+        width = max(len(r[0]) for r in rows)
+        print(f"{'trial':<{width}}  {'env steps':>12}  {'s/step':>12}  CPU-h")
+        for r in rows:
+            print(f"{r[0]:<{width}}  {r[1]:>12}  {r[2]:>12}  {r[3]}")
+        print(total)
+        return 0
+    if args.dry_run:
+        for trial in spec.trials(root):
+            print(" ".join(["legion", *trial_argv(spec, trial)[3:]]))
+        return 0
+    if not args.build_only:
+        outcome = run_sweep(spec, root, backend_from_args(args, root))
+        copy_results(root / "results", results)
+        if not all(c == 0 for c in outcome["codes"].values()):
+            print("some trials failed; the report is built from the finished ones")
+    if not (results / "index.json").is_file():
+        raise LegionError(
+            f"{results}: no gathered summaries; run `legion reproduce {exp.name}` first"
+        )
+    written = build(exp, args.scale, results, docs, command)
+    print(f"report: {written['html']}")
+    return 0

@@ -1,0 +1,642 @@
+"""The paper's experiments as recipes: a sweep per scale, and the tables built from its summaries.
+
+Each :class:`Experiment` names what the paper reports, the sweep that measures it at two
+scales (``cpu``: sized for a 2-core machine; ``paper``: the paper's budget, for a cluster or a
+GPU) and how its tables are built from the gathered run summaries (pure functions of the
+summaries: the same summaries give the same tables, byte for byte).
+
+============  ==================================================================  ==========
+name          what                                                                paper
+============  ==================================================================  ==========
+main          every lifelong method on the stream (Fig. 4a, Table 1)              0.84, F 0.00
+orders        easy-to-hard, reverse and random orders, LEGION and fine-tuning     0.82 / 0.57 / 0.71
+fewshot       five tasks x three loops; eq. (4) between exposures (Ext. Table 2)  11.96 %, 21.36 %
+loop-twice    the stream twice; does the knowledge space reuse components (3f)    K unchanged
+ablations     no knowledge space / language / generative modules, hard assignment  Suppl. 3.3-3.4
+multitask     LEGION against MT-SAC, FiLM and CARE, all tasks at once             0.94
+============  ==================================================================  ==========
+
+The ``cpu`` scale runs on :data:`CPU_PRESET` over :data:`CPU_TASKS`; the verdict of a ``cpu``
+measurement against the paper is "not comparable" (another stream and budget), and the tables
+say so.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from legion.errors import LegionError, closest
+from legion.metrics.aggregate import aggregate_seeds
+from legion.metrics.statistics import paired_difference
+from legion.report.tables import Table, fmt_ci
+from legion.sweep.spec import SweepSpec
+
+SCALES = ("cpu", "paper")
+#: The preset and tasks of the ``cpu`` scale (one place to move it to another CPU stream).
+CPU_PRESET = "quick"
+CPU_TASKS = ("reach", "drawer-close", "handle-press")
+#: Bootstrap replications of the tables' intervals (seeded: rebuilt tables are identical).
+REPS = 2_000
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One finished trial: its grid settings (``key -> value`` text) and its run summary."""
+
+    settings: dict[str, str]
+    summary: dict[str, Any]
+
+    @property
+    def seed(self) -> int:
+        return int(self.settings.get("seed", self.summary["config"]["config"]["seed"]))
+
+    @property
+    def agent(self) -> str:
+        return str(self.settings.get("agent", self.summary["config"]["config"]["agent"]))
+
+    @property
+    def final(self) -> float:
+        """Final average success P(T) of the last loop (eq. (1))."""
+        return float(self.summary["metrics"]["final_average_success"])
+
+    def loop_metric(self, key: str, loop: int = -1) -> float:
+        value = self.summary["metrics"].get("loops", [{}])[loop].get(key)
+        return math.nan if value is None else float(value)
+
+
+@dataclass(frozen=True)
+class HeadlineRow:
+    """One line of ``docs/results.md``'s opening table."""
+
+    experiment: str
+    quantity: str
+    paper: str
+    ours: str
+    verdict: str
+
+    def cells(self) -> list[str]:
+        return [self.experiment, self.quantity, self.paper, self.ours, self.verdict]
+
+
+HEADLINE_HEADER = ["experiment", "quantity", "paper", "ours (95 % CI)", "verdict"]
+
+
+@dataclass(frozen=True)
+class Experiment:
+    name: str
+    title: str
+    paper: str
+    """What the paper reports, with where."""
+    grids: dict[str, dict[str, Any]]
+    """Per scale: the sweep's ``preset``, ``grid`` and ``overrides``."""
+    tables: Callable[[list[Entry]], list[Table]]
+    headline: Callable[[list[Entry], str], list[HeadlineRow]]
+    reference: str | None = None
+    """The method the report's paired comparisons are against."""
+    notes: list[str] = field(default_factory=list)
+
+    def spec(self, scale: str) -> SweepSpec:
+        if scale not in self.grids:
+            raise LegionError(f"{self.name} has no {scale!r} scale; scales: {sorted(self.grids)}")
+        g = self.grids[scale]
+        return SweepSpec(
+            name=f"{self.name}-{scale}",
+            preset=g["preset"],
+            grid={k: list(v) for k, v in g["grid"].items()},
+            overrides=list(g.get("overrides", [])),
+            threads=1,
+            variants={k: list(v) for k, v in g.get("variants", {}).items()},
+        )
+
+
+# ---------------------------------------------------------------------- shared pieces
+
+
+def by(entries: list[Entry], key: Callable[[Entry], str]) -> dict[str, list[Entry]]:
+    """Entries grouped by ``key`` (in order of first appearance), each group sorted by seed."""
+    out: dict[str, list[Entry]] = defaultdict(list)
+    for e in entries:
+        out[key(e)].append(e)
+    return {k: sorted(v, key=lambda e: e.seed) for k, v in out.items()}
+
+
+def ci(values: list[float]):
+    """Mean and 95 % percentile-bootstrap interval over seeds (seeded)."""
+    return aggregate_seeds(np.asarray(values, dtype=float), n_bootstrap=REPS)
+
+
+def paired(a: list[Entry], b: list[Entry], value: Callable[[Entry], float]):
+    """The paired difference a − b over the seeds both have (None without a shared seed)."""
+    sa, sb = {e.seed: value(e) for e in a}, {e.seed: value(e) for e in b}
+    seeds = sorted(set(sa) & set(sb))
+    if not seeds:
+        return None, seeds
+    return paired_difference([sa[s] for s in seeds], [sb[s] for s in seeds], reps=REPS), seeds
+
+
+def verdict(paper_value: float, estimate, scale: str) -> str:
+    """reproduced (the paper's value inside our interval) / not reproduced, at the paper's
+    scale; at the CPU scale the measurement is of another stream and budget."""
+    if scale != "paper":
+        return f"not comparable ({CPU_PRESET} stream at the cpu scale)"
+    if not math.isfinite(float(estimate.mean)):
+        return "not measured"
+    inside = float(estimate.ci_low) <= paper_value <= float(estimate.ci_high)
+    return "reproduced" if inside else "not reproduced"
+
+
+def _method_table(title: str, groups: dict[str, list[Entry]], note: str) -> Table:
+    rows = []
+    for name, es in groups.items():
+        rows.append(
+            [
+                name,
+                str(len(es)),
+                fmt_ci(ci([e.final for e in es])),
+                fmt_ci(ci([e.loop_metric("mean_forgetting") for e in es])),
+                fmt_ci(ci([e.loop_metric("mean_forward_transfer") for e in es])),
+            ]
+        )
+    header = ["method", "seeds", "P(T)", "forgetting", "forward transfer"]
+    return Table(title, header, rows, note)
+
+
+def _paired_table(title: str, groups: dict[str, list[Entry]], ref: str) -> Table | None:
+    if ref not in groups:
+        return None
+    rows = []
+    for name, es in groups.items():
+        if name == ref:
+            continue
+        d, seeds = paired(es, groups[ref], lambda e: e.final)
+        if d is None:
+            continue
+        inside = d.ci_low <= 0.0 <= d.ci_high
+        rows.append([name, str(len(seeds)), fmt_ci(d), "inside the noise" if inside else "outside"])
+    note = f"Per-seed P(T) of each method minus {ref}'s on the same seeds; bootstrap over pairs."
+    return Table(title, ["method", "pairs", f"Δ P(T) vs {ref}", "0 in the interval"], rows, note)
+
+
+# ---------------------------------------------------------------------- main
+
+
+def _main_tables(entries: list[Entry]) -> list[Table]:
+    groups = by(entries, lambda e: e.agent)
+    out = [
+        _method_table(
+            "Every method on the stream",
+            groups,
+            "Mean over seeds with a 95 % percentile-bootstrap interval; P(T) is the final "
+            "average success (eq. (1)), forgetting and forward transfer eqs. (2)-(3).",
+        )
+    ]
+    p = _paired_table("Paired against LEGION", groups, "legion")
+    return out + ([p] if p else [])
+
+
+def _main_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
+    legion = [e for e in entries if e.agent == "legion"]
+    if not legion:
+        return []
+    final = ci([e.final for e in legion])
+    forget = ci([e.loop_metric("mean_forgetting") for e in legion])
+    return [
+        HeadlineRow("main", "LEGION P(T)", "0.84", fmt_ci(final), verdict(0.84, final, scale)),
+        HeadlineRow(
+            "main", "LEGION forgetting", "0.00", fmt_ci(forget), verdict(0.0, forget, scale)
+        ),
+    ]
+
+
+# ---------------------------------------------------------------------- orders
+
+ORDER_PAPER = {"easy-to-hard": 0.82, "reverse": 0.57, "random": 0.71}
+
+
+def order_of(e: Entry, base: tuple[str, ...]) -> str:
+    """easy-to-hard (the base order), reverse, or random (any other order)."""
+    tasks = tuple(e.summary["stream"]["tasks"])
+    name = e.summary["stream"].get("name")
+    if name in ORDER_PAPER:
+        return name
+    if tasks == tuple(base):
+        return "easy-to-hard"
+    if tasks == tuple(base)[::-1]:
+        return "reverse"
+    return "random"
+
+
+def _orders_groups(entries: list[Entry]) -> dict[str, list[Entry]]:
+    return by(entries, lambda e: f"{e.agent}, {order_of(e, CPU_TASKS)}")
+
+
+def _orders_tables(entries: list[Entry]) -> list[Table]:
+    rows = []
+    for name, es in _orders_groups(entries).items():
+        order = name.split(", ")[1]
+        rows.append(
+            [name, str(len(es)), fmt_ci(ci([e.final for e in es])), str(ORDER_PAPER[order])]
+        )
+    note = (
+        "P(T) by task order; the paper column is the authors' own LEGION curves (their "
+        "repository's lifelong data), on their ten tasks."
+    )
+    return [
+        Table(
+            "Final average success by order",
+            ["method, order", "seeds", "P(T)", "paper"],
+            rows,
+            note,
+        )
+    ]
+
+
+def _orders_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
+    out = []
+    for name, es in _orders_groups(entries).items():
+        agent, order = name.split(", ")
+        if agent != "legion":
+            continue
+        est = ci([e.final for e in es])
+        paper = ORDER_PAPER[order]
+        out.append(
+            HeadlineRow(
+                "orders",
+                f"LEGION P(T), {order}",
+                f"{paper:.2f}",
+                fmt_ci(est),
+                verdict(paper, est, scale),
+            )
+        )
+    return out
+
+
+# ---------------------------------------------------------------------- fewshot
+
+FEWSHOT_PAPER = {"1->2": 11.96, "1->3": 21.36}
+
+
+def improvement(e: Entry, pair: str) -> float:
+    """Mean over tasks of eq. (4)'s improvement (%) between two exposures of one run."""
+    table = e.summary["metrics"].get("fewshot_improvement", {})
+    values = [v[pair] for v in table.values() if v.get(pair) is not None]
+    return float(np.mean(values)) * 100.0 if values else math.nan
+
+
+def _fewshot_pairs(entries: list[Entry]) -> list[str]:
+    pairs: dict[str, None] = {}
+    for e in entries:
+        for v in e.summary["metrics"].get("fewshot_improvement", {}).values():
+            pairs.update(dict.fromkeys(v))
+    return sorted(pairs)
+
+
+def _fewshot_tables(entries: list[Entry]) -> list[Table]:
+    pairs = _fewshot_pairs(entries)
+    rows = []
+    for name, es in by(entries, lambda e: e.agent).items():
+        rows.append(
+            [name, str(len(es))] + [fmt_ci(ci([improvement(e, p) for e in es]), 1) for p in pairs]
+        )
+    note = (
+        "Eq. (4)'s improvement (%) between exposures of each task, averaged over the tasks of a "
+        "run; mean over seeds with a 95 % bootstrap interval. Paper (LEGION): 11.96 % from the "
+        "first to the second loop, 21.36 % from the first to the third."
+    )
+    return [
+        Table("Few-shot improvement between exposures", ["method", "seeds", *pairs], rows, note)
+    ]
+
+
+def _fewshot_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
+    legion = [e for e in entries if e.agent == "legion"]
+    out = []
+    for pair, paper in FEWSHOT_PAPER.items():
+        if not legion or pair not in _fewshot_pairs(legion):
+            continue
+        est = ci([improvement(e, pair) for e in legion])
+        out.append(
+            HeadlineRow(
+                "fewshot",
+                f"LEGION improvement {pair} (%)",
+                f"{paper:.2f}",
+                fmt_ci(est, 1),
+                verdict(paper, est, scale),
+            )
+        )
+    return out
+
+
+# ---------------------------------------------------------------------- loop-twice
+
+
+def continuity(e: Entry) -> float:
+    """Mean over tasks of (success when the task's second visit begins) − (success at the
+    end of its first visit): 0 when the second loop starts where the first ended."""
+    evals = e.summary["evals"]
+    ends = [r for r in evals if r["end_of_task"]]
+    gaps = []
+    for task in e.summary["tasks"]:
+        first = [r for r in ends if r["loop"] == 0 and r["trained_task"] == task]
+        visits = [i for i, r in enumerate(ends) if r["loop"] == 1 and r["trained_task"] == task]
+        if not first or not visits:
+            continue
+        i = visits[0]
+        before = ends[i - 1]["success"][task] if i > 0 else math.nan
+        gaps.append(before - first[0]["success"][task])
+    return float(np.mean(gaps)) if gaps else math.nan
+
+
+def _loop_tables(entries: list[Entry]) -> list[Table]:
+    rows = []
+    for name, es in by(entries, lambda e: e.agent).items():
+        rows.append(
+            [
+                name,
+                str(len(es)),
+                fmt_ci(ci([e.loop_metric("final_average_success", 0) for e in es])),
+                fmt_ci(ci([e.loop_metric("final_average_success", 1) for e in es])),
+                fmt_ci(ci([continuity(e) for e in es])),
+            ]
+        )
+    note = (
+        "P(T) at the end of each loop, and the mean change of each task's success between the "
+        "end of its first visit and the start of its second (0: the second loop starts where "
+        "the first ended). The knowledge space's components per loop are in each LEGION run's "
+        "knowledge/loops.json (`legion knowledge show RUN`)."
+    )
+    header = ["method", "seeds", "P(T) loop 1", "P(T) loop 2", "start of loop 2 − end of loop 1"]
+    return [Table("The stream twice", header, rows, note)]
+
+
+def _loop_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
+    legion = [e for e in entries if e.agent == "legion"]
+    if not legion:
+        return []
+    est = ci([continuity(e) for e in legion])
+    return [
+        HeadlineRow(
+            "loop-twice",
+            "LEGION success kept into loop 2 (Δ)",
+            "≈ 0 (Fig. 3f)",
+            fmt_ci(est),
+            verdict(0.0, est, scale),
+        )
+    ]
+
+
+# ---------------------------------------------------------------------- ablations
+
+ABLATIONS = {
+    "full": [],
+    "no-knowledge-space": ["legion.knowledge_space=false"],
+    "no-language": ["legion.language=false"],
+    "no-generative-modules": ["legion.language_decoder=false", "legion.dynamics_decoder=false"],
+    "hard-assignment": ["legion.assignment=hard"],
+}
+
+
+def ablation_of(e: Entry) -> str:
+    """The trial's variant of :data:`ABLATIONS` (its sweep's ``variants`` axis)."""
+    return e.settings.get("variant", "full")
+
+
+def _ablation_tables(entries: list[Entry]) -> list[Table]:
+    groups = by(entries, ablation_of)
+    out = [
+        _method_table(
+            "LEGION and its ablations", groups, "Mean over seeds, 95 % bootstrap interval."
+        )
+    ]
+    p = _paired_table("Each ablation paired against the full method", groups, "full")
+    return out + ([p] if p else [])
+
+
+def _ablation_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
+    groups = by(entries, ablation_of)
+    out = []
+    for name, es in groups.items():
+        if name == "full" or "full" not in groups:
+            continue
+        d, _ = paired(es, groups["full"], lambda e: e.final)
+        if d is None:
+            continue
+        out.append(
+            HeadlineRow(
+                "ablations",
+                f"Δ P(T), {name} − full",
+                "< 0 (Suppl. 3.3-3.4)",
+                fmt_ci(d),
+                "inside the noise"
+                if d.ci_low <= 0 <= d.ci_high
+                else ("lower" if d.value < 0 else "higher"),
+            )
+        )
+    return out
+
+
+# ---------------------------------------------------------------------- multitask
+
+
+def _multitask_tables(entries: list[Entry]) -> list[Table]:
+    rows = [
+        [name, str(len(es)), fmt_ci(ci([e.final for e in es]))]
+        for name, es in by(entries, lambda e: e.agent).items()
+    ]
+    note = "Average success over the tasks at the end of training; paper (LEGION): 0.94."
+    return [Table("All tasks at once", ["method", "seeds", "final success"], rows, note)]
+
+
+def _multitask_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
+    legion = [e for e in entries if e.agent == "legion"]
+    if not legion:
+        return []
+    est = ci([e.final for e in legion])
+    return [
+        HeadlineRow(
+            "multitask", "LEGION final success", "0.94", fmt_ci(est), verdict(0.94, est, scale)
+        )
+    ]
+
+
+# ---------------------------------------------------------------------- the registry
+
+CPU_STREAM = ",".join(CPU_TASKS)
+CPU_COMMON = ["layout_mode=random", "eval_protocol=heldout", "tensorboard=false"]
+PAPER_COMMON = ["tensorboard=false"]
+LIFELONG = ["finetune", "perfect-memory", "packnet", "ewc", "l2", "agem", "legion"]
+
+
+EXPERIMENTS: dict[str, Experiment] = {
+    e.name: e
+    for e in (
+        Experiment(
+            "main",
+            "Every lifelong method on the stream",
+            "Table 1 (LEGION, easy-to-hard, 10 tasks x 1M steps, 5 seeds): final average "
+            "success 0.84, forgetting 0.00, forward transfer 0.10; Fig. 4a for the baselines.",
+            {
+                "cpu": {
+                    "preset": CPU_PRESET,
+                    "grid": {"agent": LIFELONG, "seed": [0, 1, 2]},
+                    "overrides": [f"stream={CPU_STREAM}", *CPU_COMMON],
+                },
+                "paper": {
+                    "preset": "paper",
+                    "grid": {"agent": LIFELONG, "seed": [0, 1, 2, 3, 4]},
+                    "overrides": PAPER_COMMON,
+                },
+            },
+            _main_tables,
+            _main_headline,
+            reference="legion",
+        ),
+        Experiment(
+            "orders",
+            "Task orders",
+            "The authors' LEGION curves (their repository's lifelong data): final average "
+            "success 0.82 easy-to-hard, 0.57 reverse, 0.71 random.",
+            {
+                "cpu": {
+                    "preset": CPU_PRESET,
+                    "grid": {
+                        "agent": ["legion", "finetune"],
+                        "stream": [
+                            CPU_STREAM,
+                            ",".join(CPU_TASKS[::-1]),
+                            ",".join((CPU_TASKS[1], CPU_TASKS[0], *CPU_TASKS[2:])),
+                        ],
+                        "seed": [0, 1, 2],
+                    },
+                    "overrides": CPU_COMMON,
+                },
+                "paper": {
+                    "preset": "paper",
+                    "grid": {
+                        "agent": ["legion", "finetune"],
+                        "stream": ["easy-to-hard", "reverse", "random"],
+                        "seed": [0, 1, 2],
+                    },
+                    "overrides": PAPER_COMMON,
+                },
+            },
+            _orders_tables,
+            _orders_headline,
+        ),
+        Experiment(
+            "fewshot",
+            "Few-shot recall",
+            "Extended Data Table 2: eq. (4)'s improvement averages 11.96 % from the first to "
+            "the second loop and 21.36 % from the first to the third (five tasks x three loops, "
+            "a buffer of the last three tasks).",
+            {
+                "cpu": {
+                    "preset": CPU_PRESET,
+                    "grid": {"agent": ["legion", "finetune", "perfect-memory"], "seed": [0, 1, 2]},
+                    "overrides": [
+                        "stream=few-shot",
+                        "loops=3",
+                        "steps_per_task=10000",
+                        "replay.policy=fifo",
+                        "replay.capacity_tasks=3",
+                        *CPU_COMMON,
+                    ],
+                },
+                "paper": {
+                    "preset": "paper",
+                    "grid": {"agent": ["legion", "finetune", "perfect-memory"], "seed": [0, 1, 2]},
+                    "overrides": [
+                        "stream=few-shot",
+                        "loops=3",
+                        "replay.policy=fifo",
+                        "replay.capacity_tasks=3",
+                        *PAPER_COMMON,
+                    ],
+                },
+            },
+            _fewshot_tables,
+            _fewshot_headline,
+        ),
+        Experiment(
+            "loop-twice",
+            "The stream twice",
+            "Fig. 3f: on a second loop the knowledge space files each task's latents in the "
+            "component of its first loop; no component is added.",
+            {
+                "cpu": {
+                    "preset": CPU_PRESET,
+                    "grid": {"agent": ["legion", "finetune"], "seed": [0, 1, 2]},
+                    "overrides": [f"stream={CPU_STREAM}", "loops=2", *CPU_COMMON],
+                },
+                "paper": {
+                    "preset": "paper",
+                    "grid": {"agent": ["legion", "finetune"], "seed": [0, 1, 2]},
+                    "overrides": ["loops=2", *PAPER_COMMON],
+                },
+            },
+            _loop_tables,
+            _loop_headline,
+        ),
+        Experiment(
+            "ablations",
+            "Ablations",
+            "Supplementary 3.3-3.4: without the knowledge space, the language or the generative "
+            "modules, and with hard assignment, lifelong learning is less stable (curves, no "
+            "single number).",
+            {
+                "cpu": {
+                    "preset": CPU_PRESET,
+                    "grid": {"seed": [0, 1, 2]},
+                    "variants": ABLATIONS,
+                    "overrides": ["agent=legion", f"stream={CPU_STREAM}", *CPU_COMMON],
+                },
+                "paper": {
+                    "preset": "paper",
+                    "grid": {"seed": [0, 1, 2]},
+                    "variants": ABLATIONS,
+                    "overrides": ["agent=legion", *PAPER_COMMON],
+                },
+            },
+            _ablation_tables,
+            _ablation_headline,
+            reference="legion",
+        ),
+        Experiment(
+            "multitask",
+            "Multi-task",
+            "Table 1's right column: LEGION trained on all ten tasks at once, final success "
+            "0.94; MT-SAC, FiLM and CARE from the MTRL repository as baselines.",
+            {
+                "cpu": {
+                    "preset": CPU_PRESET,
+                    "grid": {"agent": ["legion", "mtsac", "film", "care"], "seed": [0, 1, 2, 3, 4]},
+                    "overrides": ["mode=multitask", f"stream={CPU_STREAM}", *CPU_COMMON],
+                },
+                "paper": {
+                    "preset": "paper",
+                    "grid": {"agent": ["legion", "mtsac", "film", "care"], "seed": [0, 1, 2, 3, 4]},
+                    "overrides": ["mode=multitask", *PAPER_COMMON],
+                },
+            },
+            _multitask_tables,
+            _multitask_headline,
+            reference="legion",
+        ),
+    )
+}
+
+
+def get_experiment(name: str) -> Experiment:
+    if name not in EXPERIMENTS:
+        hint = closest(name, EXPERIMENTS)
+        raise LegionError(
+            f"unknown experiment {name!r}; experiments: {', '.join(EXPERIMENTS)}"
+            + (f" (closest: {', '.join(hint)})" if hint else "")
+        )
+    return EXPERIMENTS[name]

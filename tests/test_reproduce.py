@@ -1,0 +1,199 @@
+"""``legion reproduce``: every recipe's sweep resolves at both scales, each table builder
+against small fixture summaries (built from committed ones), the verdicts, the plan, and a
+report rebuilt byte for byte from the same summaries."""
+
+import copy
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from legion.errors import LegionError
+from legion.reproduce.build import build, load_entries, measured_costs, plan
+from legion.reproduce.experiments import (
+    ABLATIONS,
+    CPU_TASKS,
+    EXPERIMENTS,
+    SCALES,
+    Entry,
+    continuity,
+    get_experiment,
+    improvement,
+    order_of,
+)
+from legion.sweep.spec import parse_spec
+from runtools import legion
+
+COMMITTED = Path(__file__).resolve().parents[1] / "results" / "quick-heldout"
+
+
+def committed(agent: str, seed: int) -> dict:
+    return json.loads((COMMITTED / f"{agent}-seed{seed}.json").read_text())
+
+
+def gathered(tmp_path: Path, entries: list[tuple[dict, dict]]) -> Path:
+    """A results folder as a sweep gathers it: index.json and one summary per trial."""
+    out = tmp_path / "results"
+    out.mkdir()
+    trials = []
+    for i, (settings, summary) in enumerate(entries):
+        name = f"trial{i}"
+        (out / f"{name}.json").write_text(json.dumps(summary))
+        trials.append(
+            {"trial": name, "settings": settings, "state": "done", "summary": f"{name}.json"}
+        )
+    (out / "index.json").write_text(json.dumps({"sweep": "x", "trials": trials}))
+    return out
+
+
+def heldout_entries():
+    return [
+        ({"agent": a, "seed": str(s)}, committed(a, s))
+        for a in ("legion", "finetune")
+        for s in (0, 1, 2)
+    ]
+
+
+@pytest.mark.parametrize("scale", SCALES)
+@pytest.mark.parametrize("name", list(EXPERIMENTS))
+def test_every_recipe_is_a_valid_sweep_at_both_scales(name, scale):
+    spec = get_experiment(name).spec(scale)
+    again = parse_spec(spec.to_dict(), f"{name}-{scale}")  # every cell resolves to a config
+    assert again.to_dict() == spec.to_dict()
+    assert len(spec.trials(Path("."))) >= 6
+    seeds = {dict(t.settings).get("seed") for t in spec.trials(Path("."))}
+    assert len(seeds) >= 3
+
+
+def test_the_ablation_recipe_is_a_variants_axis_with_the_full_method_first():
+    spec = get_experiment("ablations").spec("cpu")
+    trials = spec.trials(Path("runs"))
+    assert len(trials) == len(ABLATIONS) * 3
+    first = trials[0]
+    assert first.name == "variant-full_seed-0" and first.overrides() == ["seed=0"]
+    hard = [t for t in trials if dict(t.settings)["variant"] == "hard-assignment"][0]
+    assert hard.overrides() == ["legion.assignment=hard", "seed=0"]
+    with pytest.raises(LegionError, match="variants' axis"):
+        parse_spec({"name": "x", "preset": "smoke", "grid": {"variant": [1]}})
+    with pytest.raises(LegionError, match="variants must map"):
+        parse_spec({"name": "x", "preset": "smoke", "grid": {"seed": [0]}, "variants": {"a": "b"}})
+
+
+def test_main_tables_are_the_means_and_paired_differences_of_the_summaries(tmp_path):
+    entries = load_entries(gathered(tmp_path, heldout_entries()))
+    exp = get_experiment("main")
+    table, paired = exp.tables(entries)
+    rows = {r[0]: r for r in table.rows}
+    mean = np.mean([committed("legion", s)["metrics"]["final_average_success"] for s in range(3)])
+    assert rows["legion"][1] == "3" and rows["legion"][2].startswith(f"{mean:.2f} [")
+    assert paired.rows[0][0] == "finetune" and paired.rows[0][1] == "3"
+    (head, forget) = exp.headline(entries, "cpu")
+    assert head.paper == "0.84" and head.verdict.startswith("not comparable")
+    assert forget.quantity == "LEGION forgetting"
+
+
+def test_the_verdict_at_the_paper_scale_asks_whether_the_paper_lies_in_the_interval():
+    base = committed("legion", 0)
+    entries = []
+    for seed, value in enumerate((0.80, 0.84, 0.88)):
+        s = copy.deepcopy(base)
+        s["metrics"]["final_average_success"] = value
+        entries.append(Entry({"agent": "legion", "seed": str(seed)}, s))
+    exp = get_experiment("main")
+    assert exp.headline(entries, "paper")[0].verdict == "reproduced"
+    low = [
+        Entry(
+            e.settings,
+            {**e.summary, "metrics": {**e.summary["metrics"], "final_average_success": 0.1}},
+        )
+        for e in entries
+    ]
+    assert exp.headline(low, "paper")[0].verdict == "not reproduced"
+
+
+def test_orders_are_named_from_the_stream():
+    s = committed("legion", 0)
+    for tasks, name in (
+        (list(CPU_TASKS), "easy-to-hard"),
+        (list(CPU_TASKS[::-1]), "reverse"),
+        ([CPU_TASKS[1], CPU_TASKS[0], CPU_TASKS[2]], "random"),
+    ):
+        e = Entry({}, {**s, "stream": {**s["stream"], "tasks": tasks, "name": "custom"}})
+        assert order_of(e, CPU_TASKS) == name
+    e = Entry({}, {**s, "stream": {**s["stream"], "name": "reverse"}})
+    assert order_of(e, CPU_TASKS) == "reverse"
+    rows = get_experiment("orders").headline(
+        [Entry({"agent": "legion", "seed": str(i)}, s) for i in range(3)], "cpu"
+    )
+    assert [(r.quantity, r.paper) for r in rows] == [("LEGION P(T), easy-to-hard", "0.82")]
+
+
+def test_fewshot_improvement_is_the_mean_over_tasks_in_percent():
+    s = copy.deepcopy(committed("legion", 0))
+    s["metrics"]["fewshot_improvement"] = {
+        "reach": {"1->2": 0.2, "1->3": 0.3},
+        "push": {"1->2": 0.1, "1->3": None},
+    }
+    e = Entry({"agent": "legion", "seed": "0"}, s)
+    assert improvement(e, "1->2") == pytest.approx(15.0)
+    assert improvement(e, "1->3") == pytest.approx(30.0)
+    (table,) = get_experiment("fewshot").tables([e])
+    assert table.header == ["method", "seeds", "1->2", "1->3"]
+    rows = get_experiment("fewshot").headline([e], "cpu")
+    assert [r.paper for r in rows] == ["11.96", "21.36"]
+
+
+def test_continuity_compares_a_task_at_its_first_end_with_the_start_of_its_second_visit():
+    def rec(loop, task, success):
+        return {"end_of_task": True, "loop": loop, "trained_task": task, "success": success}
+
+    evals = [
+        rec(0, "a", {"a": 1.0, "b": 0.0}),
+        rec(0, "b", {"a": 0.5, "b": 0.8}),  # just before a's second visit: a is at 0.5
+        rec(1, "a", {"a": 1.0, "b": 0.6}),  # just before b's second visit: b is at 0.6
+        rec(1, "b", {"a": 1.0, "b": 1.0}),
+    ]
+    e = Entry({}, {"tasks": ["a", "b"], "evals": evals})
+    assert continuity(e) == pytest.approx(((0.5 - 1.0) + (0.6 - 0.8)) / 2)
+    assert math.isnan(continuity(Entry({}, {"tasks": ["a"], "evals": evals[:2]})))
+
+
+def test_the_report_is_rebuilt_byte_for_byte_from_the_same_summaries(tmp_path):
+    results = gathered(tmp_path, heldout_entries())
+    exp = get_experiment("main")
+    a = build(exp, "cpu", results, tmp_path / "a", "legion reproduce main --build-only")
+    b = build(exp, "cpu", results, tmp_path / "b", "legion reproduce main --build-only")
+    for key in ("markdown", "headline"):
+        assert Path(a[key]).read_bytes() == Path(b[key]).read_bytes()
+    text = Path(a["markdown"]).read_text()
+    assert "Against the paper" in text and "Every lifelong method on the stream" in text
+    assert json.loads(Path(a["headline"]).read_text())["rows"][0]["paper"] == "0.84"
+
+
+def test_the_plan_prices_trials_from_committed_summaries():
+    costs = measured_costs([str(COMMITTED)])
+    assert costs  # the held-out seeds time finetune and legion
+    rows, total = plan(get_experiment("loop-twice"), "cpu", [str(COMMITTED)])
+    assert len(rows) == 6 and "CPU-hours measured" in total
+    assert all(r[3] != "?" for r in rows)
+    legion_row = [r for r in rows if r[0].startswith("agent-legion")][0]
+    assert legion_row[1] == f"{3 * 40_000 * 2:,}"  # three tasks x 40k steps x two loops
+
+
+def test_the_command_lists_plans_and_names_unknown_experiments(tmp_path):
+    out = legion("reproduce", "--list").stdout
+    assert all(name in out for name in EXPERIMENTS)
+    bad = legion("reproduce", "mian", check=False)
+    assert bad.returncode == 2 and "closest: main" in bad.stderr
+    none = legion("reproduce", "main", "--build-only", "--results", str(tmp_path), check=False)
+    assert none.returncode == 2 and "no gathered summaries" in none.stderr
+    results = gathered(tmp_path, heldout_entries())
+    docs = tmp_path / "docs"
+    done = legion(
+        "reproduce", "main", "--build-only", "--results", str(results), "--docs", str(docs)
+    )
+    assert "report:" in done.stdout and (docs / "report.html").is_file()
+    shutil.rmtree(docs)
