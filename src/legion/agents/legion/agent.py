@@ -27,6 +27,7 @@ import torch
 
 from legion.agents.cloning import CloneMemory, cloning_losses, snapshot_outputs
 from legion.agents.legion.config import Z_MODES, LegionConfig
+from legion.agents.legion.heads import HeadRouter, KnowledgeHeads
 from legion.agents.legion.model import UpstreamModel, gaussian_log_scores
 from legion.agents.legion.record import KnowledgeRecord, summarize_refit
 from legion.agents.legion.runfiles import (
@@ -71,6 +72,7 @@ class Legion(Method):
         self.loops: list[dict[str, Any]] = []
         self.last_refit: dict[str, Any] | None = None
         self.memory: CloneMemory | None = None
+        self.router: HeadRouter | None = None
         self._current_components = torch.zeros(0, dtype=torch.long)
 
     # ------------------------------------------------------------------ construction
@@ -108,6 +110,13 @@ class Legion(Method):
         ).to(self.device)
         self.optimizer = self._make_optimizer()
         self.dpmm = DPMM(cfg.dpmm) if cfg.knowledge_space else None
+        if cfg.heads:
+            self.router = HeadRouter(
+                cfg.heads, slice(sac.obs_dim, sac.obs_dim + cfg.z_dim), cfg.assignment == "hard"
+            )
+            sac.replace_networks(
+                KnowledgeHeads(sac.actor, self.router), KnowledgeHeads(sac.critic, self.router)
+            )
         if not cfg.detach_z:
             sac.add_parameters(self.model.encoder_parameters())
         self._stats = torch.zeros(6, device=self.device)
@@ -159,6 +168,7 @@ class Legion(Method):
             "z_mode": cfg.z_mode,
             "eval_z_mode": cfg.eval_z_mode,
             "detach_z": cfg.detach_z,
+            "heads": cfg.heads,
             "upstream_parameters": n_params,
             "cloning": (
                 {
@@ -452,6 +462,19 @@ class Legion(Method):
         means, covs = self.dpmm.component_tensors(self.device, torch.float32)
         log_w = torch.as_tensor(np.log(self.dpmm.weights_), dtype=torch.float32).to(self.device)
         self._components = (means, covs, log_w)
+        if self.router is not None:
+            self._route()
+
+    def _route(self) -> None:
+        """Give the knowledge space's components their head slots; a new component's slot
+        starts as a copy of the slot its mean was using (actor, critics and targets)."""
+        assert self.router is not None and self._components is not None and self.learner
+        ids = [int(i) for i in self.dpmm.component_ids_]
+        sac = self.learner.sac
+        nets = [n for n in (sac.actor, sac.critic, sac.critic_target) if n is not None]
+        for dst, src in self.router.assign(ids, self._components):
+            for net in nets:
+                net.copy_slot(dst, src)
 
     # ------------------------------------------------------------------ cloning
 
@@ -624,6 +647,7 @@ class Legion(Method):
             "loops": [dict(r) for r in self.loops],
             "last_refit": None if self.last_refit is None else dict(self.last_refit),
             "clone": None if self.memory is None else self.memory.state_dict(),
+            "heads": None if self.router is None else self.router.state(),
             "current_components": self._current_components.clone(),
         }
 
@@ -633,6 +657,8 @@ class Legion(Method):
         self.optimizer.load_state_dict(state["optimizer"])
         if self.dpmm is not None:
             self.dpmm = _dpmm_from_bytes(state["dpmm"], self.cfg)
+        if self.router is not None:
+            self.router.load(state["heads"])
         self._cache_components()
         self._stats.copy_(state["stats"])
         s = state["schedule"]

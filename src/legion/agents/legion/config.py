@@ -118,6 +118,10 @@ class LegionConfig:
     task, ClonEx) or component (of those, only the ones whose latent falls outside the
     knowledge-space components the current task occupies, so that a task that shares a
     component with an earlier one may change it; the task rule before the first fit)."""
+    heads: int = 0
+    """Knowledge-indexed output heads (:mod:`legion.agents.legion.heads`): this many slots of
+    the actor's and critics' output layer, one per knowledge-space component, mixed by the
+    component's responsibility for z; 0 (the paper) keeps one output layer."""
     dpmm: DPMMConfig = field(default_factory=DPMMConfig)
 
     def __post_init__(self) -> None:
@@ -158,6 +162,7 @@ class LegionConfig:
             "upstream_batch_size": self.upstream_batch_size,
             "first_fit_step": self.first_fit_step,
             "record_per_task": self.record_per_task,
+            "heads": self.heads,
             "dyn_weight": self.dyn_weight,
             "embed_weight": self.embed_weight,
             "kl_weight": self.kl_weight,
@@ -172,6 +177,11 @@ class LegionConfig:
             raise LegionError(
                 "legion.language=false and legion.observation=false leave the task encoder "
                 "without input; switch one of them on"
+            )
+        if self.heads and not self.knowledge_space:
+            raise LegionError(
+                "legion.heads indexes output heads by knowledge-space component; it needs "
+                "legion.knowledge_space=true"
             )
         if not self.knowledge_space:
             for key in ("z_mode", "eval_z_mode"):
