@@ -99,7 +99,7 @@ SMOKE = [
 def test_diagnostics_write_a_row_per_seen_task_and_leave_training_unchanged(tmp_path):
     plain = make_learner(resolve_config("smoke", SMOKE), tmp_path / "plain")
     plain.train()
-    cfg = resolve_config("smoke", SMOKE + ["diagnostics=true"])
+    cfg = resolve_config("smoke", SMOKE + ["diagnostics=true", "legion.probe_every_task=true"])
     make_learner(cfg, tmp_path / "diag").train()
     rows = read_csv(tmp_path / "diag" / "diagnostics.csv")
     assert rows[0] == list(FIELDS)
@@ -118,13 +118,31 @@ def test_diagnostics_write_a_row_per_seen_task_and_leave_training_unchanged(tmp_
         assert float(r["value_error"]) == pytest.approx(
             float(r["implied_return"]) - float(r["realised_return"]), rel=1e-4, abs=1e-4
         )
+    # the probe: every task under every seen task's latent; its diagonal is the evaluation
+    probe = read_csv(tmp_path / "diag" / "probe.csv")
+    table = [dict(zip(probe[0], r)) for r in probe[1:]]
+    assert [(r["trained_task"], r["latent_task"]) for r in table] == [
+        ("reach", "reach"),
+        ("reach", "reach"),
+        ("drawer-close", "reach"),
+        ("drawer-close", "reach"),
+        ("drawer-close", "drawer-close"),
+        ("drawer-close", "drawer-close"),
+    ]
+    eval_rows = read_csv(tmp_path / "diag" / "eval.csv")
+    ends = [dict(zip(eval_rows[0], r)) for r in eval_rows[1:]]
+    ends = [e for e in ends if e["end_of_task"] == "1"]
+    for r in table:
+        if r["latent_task"] == r["eval_task"]:
+            same = [e for e in ends if (e["step"], e["eval_task"]) == (r["step"], r["eval_task"])]
+            assert same and float(same[0]["success"]) == float(r["success"])
     # the measurements leave no trace on training
     assert read_csv(tmp_path / "diag" / "eval.csv") == read_csv(tmp_path / "plain" / "eval.csv")
     assert training_rows(tmp_path / "diag") == training_rows(tmp_path / "plain")
 
 
 def test_a_run_with_diagnostics_resumes_bit_for_bit(tmp_path, monkeypatch):
-    cfg = resolve_config("smoke", SMOKE + ["diagnostics=true"])
+    cfg = resolve_config("smoke", SMOKE + ["diagnostics=true", "legion.probe_every_task=true"])
     reference = tmp_path / "reference"
     make_learner(cfg, reference).train()
     out = tmp_path / "run"
@@ -133,7 +151,7 @@ def test_a_run_with_diagnostics_resumes_bit_for_bit(tmp_path, monkeypatch):
     with pytest.raises(TrainingStopped):
         learner.train()
     make_learner(cfg, out, resume=True).train()
-    for name in ("eval.csv", "diagnostics.csv"):
+    for name in ("eval.csv", "diagnostics.csv", "probe.csv"):
         assert read_csv(out / name) == read_csv(reference / name)
     assert training_rows(out) == training_rows(reference)
 

@@ -34,6 +34,7 @@ from legion.agents.legion.runfiles import (
     UPSTREAM_FIELDS,
     append_upstream_row,
     trim_run_files,
+    write_probe,
     write_z_modes,
 )
 from legion.agents.legion.schedule import UpstreamSchedule
@@ -69,6 +70,8 @@ class Legion(Method):
         self.n_upstream = 0
         self.n_refits = 0
         self.z_mode_rows: list[dict[str, Any]] = []
+        self.probe_rows: list[dict[str, Any]] = []
+        self._forced_task: int | None = None
         self.loops: list[dict[str, Any]] = []
         self.last_refit: dict[str, Any] | None = None
         self.memory: CloneMemory | None = None
@@ -197,6 +200,8 @@ class Legion(Method):
         reparameterisation noise of a sampled z."""
         assert self.learner is not None
         mode = self.cfg.eval_z_mode if deterministic else self.cfg.z_mode
+        if self._forced_task is not None:  # the probe: every row under one task's latent
+            task_id = torch.full_like(task_id, self._forced_task)
         with torch.no_grad():
             mu, logvar = self.model.encode(obs, task_id)
             z = self.form_z(mu, logvar, self._forced_mode or mode, eps=noise)
@@ -556,6 +561,8 @@ class Legion(Method):
             self.keep_for_cloning(visit)
         if self.cfg.compare_z_modes:
             self.compare_z_modes(visit)
+        if self.cfg.probe_every_task:
+            self.probe(visit)
         last_of_loop = max(i for i, v in enumerate(learner.schedule) if v.loop == visit.loop)
         if learner.pos.visit == last_of_loop and self.dpmm is not None:
             entry = {
@@ -575,6 +582,35 @@ class Legion(Method):
                     f"knowledge space after loop {visit.loop + 1}: K = {after} "
                     f"(after loop {visit.loop}: {before})"
                 )
+
+    def probe(self, visit: TaskVisit) -> list[dict[str, Any]]:
+        """Every task's environment under the latent of each task seen so far (rows to
+        ``probe.csv``); the diagonal is the ordinary evaluation."""
+        learner = self.learner
+        assert learner is not None
+        seen = sorted({v.index for v in learner.schedule[: learner.pos.visit + 1]})
+        rows = []
+        for j in seen:
+            self._forced_task = j
+            try:
+                res = learner.evaluate()
+            finally:
+                self._forced_task = None
+            for task, s in res.success_rate.items():
+                rows.append(
+                    {
+                        "step": learner.pos.global_step,
+                        "loop": visit.loop,
+                        "position": visit.position,
+                        "trained_task": visit.task,
+                        "latent_task": self.tasks[j],
+                        "eval_task": task,
+                        "success": float(s),
+                    }
+                )
+        self.probe_rows += rows
+        write_probe(learner.run.path, self.probe_rows)
+        return rows
 
     def available_z_modes(self) -> list[str]:
         fitted = self.dpmm is not None and self.dpmm.is_fitted
@@ -644,6 +680,7 @@ class Legion(Method):
                 "n_refits": self.n_refits,
             },
             "z_mode_rows": [dict(r) for r in self.z_mode_rows],
+            "probe_rows": [dict(r) for r in self.probe_rows],
             "loops": [dict(r) for r in self.loops],
             "last_refit": None if self.last_refit is None else dict(self.last_refit),
             "clone": None if self.memory is None else self.memory.state_dict(),
@@ -667,6 +704,7 @@ class Legion(Method):
         self.n_upstream = int(s["n_upstream"])
         self.n_refits = int(s["n_refits"])
         self.z_mode_rows = [dict(r) for r in state["z_mode_rows"]]
+        self.probe_rows = [dict(r) for r in state.get("probe_rows", [])]
         self.loops = [dict(r) for r in state["loops"]]
         self.last_refit = state["last_refit"]
         if self.memory is not None and state.get("clone") is not None:
@@ -679,7 +717,7 @@ class Legion(Method):
         """A resumed run rewrites what it wrote after its checkpoint: drop it first."""
         run = getattr(self.learner, "run", None)
         if run is not None and Path(run.path).is_dir():
-            trim_run_files(Path(run.path), step, self.loops, self.z_mode_rows)
+            trim_run_files(Path(run.path), step, self.loops, self.z_mode_rows, self.probe_rows)
 
 
 def _workspace_map(obs_layout: str) -> tuple[torch.Tensor, torch.Tensor] | None:

@@ -75,6 +75,10 @@ class LegionConfig:
     """z during the evaluation rounds (the success matrix and curves)."""
     compare_z_modes: bool = True
     """At the end of every task also evaluate with the other z modes (z_modes.csv)."""
+    probe_every_task: bool = False
+    """At the end of every task, evaluate every task's environment under the latent of every
+    task seen so far (its instruction as side information): the cross-conditioning probe,
+    ``probe.csv``. One evaluation round per seen task."""
     detach_z: bool = True
     """Detach z for SAC (the authors): SAC gradients never reach the encoder. False lets them
     flow into the encoder, which SAC's optimiser then also steps."""

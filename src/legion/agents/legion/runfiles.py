@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from legion.agents.legion.record import KnowledgeRecord
-from legion.atomic import atomic_write_json, trim_csv
+from legion.atomic import atomic_open, atomic_write_json, trim_csv
 
 #: Columns of ``upstream.csv`` (averages over the upstream updates since the previous row).
 UPSTREAM_FIELDS = ["step", "task", "loss", "dyn", "embed", "kl", "z_std", "mu_norm", "updates"]
@@ -48,6 +48,27 @@ def write_z_modes(run_dir: Path, rows: list[dict[str, Any]]) -> None:
     atomic_write_json(path.with_name("z_modes.json"), z_mode_summary(rows))
 
 
+PROBE_FIELDS = (
+    "step",
+    "loop",
+    "position",
+    "trained_task",
+    "latent_task",
+    "eval_task",
+    "success",
+)
+
+
+def write_probe(run_dir: Path, rows: list[dict[str, Any]]) -> None:
+    """``probe.csv``: every task's success under every seen task's latent, at every task end."""
+    path = Path(run_dir) / "probe.csv"
+    with atomic_open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(PROBE_FIELDS)
+        for r in rows:
+            w.writerow([r[k] if k != "success" else f"{r[k]:.6g}" for k in PROBE_FIELDS])
+
+
 def z_mode_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """Average success of each z mode over all comparisons and at the last one; the best."""
     if not rows:
@@ -72,10 +93,15 @@ def z_mode_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def trim_run_files(
-    run_dir: Path, step: int, loops: list[dict[str, Any]], z_mode_rows: list[dict[str, Any]]
+    run_dir: Path,
+    step: int,
+    loops: list[dict[str, Any]],
+    z_mode_rows: list[dict[str, Any]],
+    probe_rows: list[dict[str, Any]] = (),
 ) -> None:
     """Bring the agent's files back to the checkpoint at ``step``: rows and refits after it
-    go; ``loops.json`` and the z-mode files are rewritten from the checkpoint's records."""
+    go; ``loops.json``, the z-mode files and the probe are rewritten from the checkpoint's
+    records."""
     path = Path(run_dir)
     if (path / "upstream.csv").exists():
         trim_csv(path / "upstream.csv", step)
@@ -87,3 +113,5 @@ def trim_run_files(
         (record.path / "loops.json").unlink()
     if z_mode_rows or (path / "z_modes.csv").exists():
         write_z_modes(path, z_mode_rows)
+    if probe_rows or (path / "probe.csv").exists():
+        write_probe(path, probe_rows)
