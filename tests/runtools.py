@@ -10,14 +10,64 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 LEGION = [sys.executable, "-m", "legion.cli"]
+
+
+#: Two tasks of 100 steps in 50-step episodes, tiny networks, one held-out layout: a stream
+#: that trains in seconds in this process (``resolve_config("smoke", SMOKE_STREAM + [...])``).
+SMOKE_STREAM = [
+    "stream=reach,drawer-close",
+    "steps_per_task=100",
+    "warmup_steps=50",
+    "episode_steps=50",
+    "eval_every=100",
+    "eval_layouts=1",
+    "checkpoint_every=100",
+    "log_every=50",
+    "threads=1",
+    "progress=false",
+    "tensorboard=false",
+    "sac.hidden=16",
+    "sac.batch_size=16",
+    "replay.record_every=25",
+]
+
+#: LEGION on that stream with a knowledge-space fit in each task.
+SMOKE_LEGION = SMOKE_STREAM + [
+    "agent=legion",
+    "log_every=25",
+    "legion.first_fit_step=40",
+    "legion.refit_every=40",
+    "legion.refit_samples=120",
+    "legion.compare_z_modes=false",
+]
+
+
+def assert_resumes_bit_for_bit(cfg, tmp_path, monkeypatch, at=130, files=("eval.csv",)):
+    """A run of ``cfg`` stopped by SIGTERM at env step ``at`` and resumed writes ``files`` and
+    the training statistics of the same run never stopped; returns the resumed learner."""
+    from legion.train.lifelong import TrainingStopped, make_learner
+
+    reference = Path(tmp_path) / "reference"
+    make_learner(cfg, reference).train()
+    out = Path(tmp_path) / "run"
+    learner = make_learner(cfg, out)
+    signal_at_step(monkeypatch, learner, at, signal.SIGTERM)
+    with pytest.raises(TrainingStopped):
+        learner.train()
+    resumed = make_learner(cfg, out, resume=True)
+    resumed.train()
+    for name in files:
+        assert read_csv(out / name) == read_csv(reference / name), name
+    assert training_rows(out) == training_rows(reference)
+    return resumed
 
 
 def slow_but(values, keep, ids=None):
     """Parameters of a test family: ``keep`` in the default suite, every other one marked slow
     (``make test-slow``), so that each family runs once in CI's budget and whole elsewhere."""
-    import pytest
-
     out = []
     for i, v in enumerate(values):
         marks = () if v == keep else (pytest.mark.slow,)

@@ -4,7 +4,6 @@ which parameters each term reaches, which stored states it may use, the memory's
 and a LEGION smoke stream with cloning that checkpoints and resumes bit for bit."""
 
 import math
-import signal
 
 import numpy as np
 import pytest
@@ -16,8 +15,8 @@ from legion.agents.legion import LegionConfig
 from legion.agents.sac import SAC, SACConfig
 from legion.errors import LegionError
 from legion.train.config import resolve_config
-from legion.train.lifelong import TrainingStopped, make_learner
-from runtools import read_csv, signal_at_step, training_rows
+from legion.train.lifelong import make_learner
+from runtools import SMOKE_LEGION, assert_resumes_bit_for_bit, read_csv
 from sactools import grads_of
 
 
@@ -144,26 +143,7 @@ def test_clone_settings_are_checked():
 
 # ---------------------------------------------------------------------- LEGION runs
 
-SMOKE = [
-    "agent=legion",
-    "stream=reach,drawer-close",
-    "steps_per_task=100",
-    "warmup_steps=50",
-    "episode_steps=50",
-    "eval_every=100",
-    "eval_layouts=1",
-    "checkpoint_every=100",
-    "log_every=25",
-    "threads=1",
-    "progress=false",
-    "tensorboard=false",
-    "sac.hidden=16",
-    "sac.batch_size=16",
-    "replay.record_every=25",
-    "legion.first_fit_step=40",
-    "legion.refit_every=40",
-    "legion.refit_samples=120",
-    "legion.compare_z_modes=false",
+SMOKE = SMOKE_LEGION + [
     "legion.clone_weight=1.0",
     "legion.clone_critic_weight=0.5",
     "legion.clone_samples=64",
@@ -216,14 +196,5 @@ def test_the_component_rule_releases_stored_states_in_the_current_tasks_componen
 
 
 def test_a_cloning_run_stopped_by_sigterm_resumes_bit_for_bit(tmp_path, monkeypatch):
-    cfg = resolve_config("smoke", SMOKE)
-    reference = tmp_path / "reference"
-    make_learner(cfg, reference).train()
-    out = tmp_path / "run"
-    learner = make_learner(cfg, out)
-    signal_at_step(monkeypatch, learner, 130, signal.SIGTERM)
-    with pytest.raises(TrainingStopped):
-        learner.train()
-    make_learner(cfg, out, resume=True).train()
-    assert read_csv(out / "eval.csv") == read_csv(reference / "eval.csv")
-    assert training_rows(out) == training_rows(reference)
+    resumed = assert_resumes_bit_for_bit(resolve_config("smoke", SMOKE), tmp_path, monkeypatch)
+    assert resumed.method.memory.count.tolist() == [64, 64]

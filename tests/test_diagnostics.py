@@ -3,7 +3,6 @@ computations on tiny fixed problems, the evaluator's discounted returns, and a s
 with ``diagnostics=true`` that writes its rows, trains exactly as without, and resumes."""
 
 import math
-import signal
 
 import numpy as np
 import pytest
@@ -19,8 +18,8 @@ from legion.train.diagnostics import (
     gradient_cosine,
     implied_return,
 )
-from legion.train.lifelong import TrainingStopped, make_learner
-from runtools import read_csv, signal_at_step, training_rows
+from legion.train.lifelong import make_learner
+from runtools import SMOKE_LEGION, assert_resumes_bit_for_bit, read_csv, training_rows
 
 
 def test_the_implied_return_of_an_exact_critic_is_the_discounted_return():
@@ -73,23 +72,8 @@ def test_the_evaluator_records_discounted_returns_and_first_and_last_states():
     assert Evaluator(["reach"], **kw).run(zero).discounted is None
 
 
-SMOKE = [
-    "agent=legion",
-    "stream=reach,drawer-close",
-    "steps_per_task=100",
-    "warmup_steps=50",
-    "episode_steps=50",
-    "eval_every=100",
+SMOKE = SMOKE_LEGION + [
     "eval_layouts=2",
-    "checkpoint_every=100",
-    "log_every=25",
-    "threads=1",
-    "progress=false",
-    "tensorboard=false",
-    "sac.hidden=16",
-    "sac.batch_size=16",
-    "replay.record_every=25",
-    "legion.compare_z_modes=false",
     "diagnostic_episodes=2",
     "diagnostic_states=32",
     "diagnostic_batch=32",
@@ -143,17 +127,8 @@ def test_diagnostics_write_a_row_per_seen_task_and_leave_training_unchanged(tmp_
 
 def test_a_run_with_diagnostics_resumes_bit_for_bit(tmp_path, monkeypatch):
     cfg = resolve_config("smoke", SMOKE + ["diagnostics=true", "legion.probe_every_task=true"])
-    reference = tmp_path / "reference"
-    make_learner(cfg, reference).train()
-    out = tmp_path / "run"
-    learner = make_learner(cfg, out)
-    signal_at_step(monkeypatch, learner, 130, signal.SIGTERM)
-    with pytest.raises(TrainingStopped):
-        learner.train()
-    make_learner(cfg, out, resume=True).train()
-    for name in ("eval.csv", "diagnostics.csv", "probe.csv"):
-        assert read_csv(out / name) == read_csv(reference / name)
-    assert training_rows(out) == training_rows(reference)
+    files = ("eval.csv", "diagnostics.csv", "probe.csv")
+    assert_resumes_bit_for_bit(cfg, tmp_path, monkeypatch, files=files)
 
 
 def test_diagnostics_settings_are_checked():

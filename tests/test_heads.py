@@ -2,8 +2,6 @@
 the single-head network exactly, the mixture equals a loop over heads, a new component adds a
 head without changing the others, and a LEGION smoke stream with heads resumes bit for bit."""
 
-import signal
-
 import pytest
 import torch
 
@@ -13,8 +11,8 @@ from legion.agents.legion.model import gaussian_log_scores
 from legion.agents.networks import EnsembleMLP
 from legion.errors import LegionError
 from legion.train.config import resolve_config
-from legion.train.lifelong import TrainingStopped, make_learner
-from runtools import read_csv, signal_at_step, training_rows
+from legion.train.lifelong import make_learner
+from runtools import SMOKE_LEGION, assert_resumes_bit_for_bit
 
 OBS, Z = 5, 2
 Z_SLICE = slice(OBS, OBS + Z)
@@ -101,45 +99,15 @@ def test_heads_need_the_knowledge_space():
         LegionConfig(heads=-1)
 
 
-SMOKE = [
-    "agent=legion",
-    "stream=reach,drawer-close",
-    "steps_per_task=100",
-    "warmup_steps=50",
-    "episode_steps=50",
-    "eval_every=100",
-    "eval_layouts=1",
-    "checkpoint_every=100",
-    "log_every=25",
-    "threads=1",
-    "progress=false",
-    "tensorboard=false",
-    "sac.hidden=16",
-    "sac.batch_size=16",
-    "replay.record_every=25",
-    "legion.first_fit_step=40",
-    "legion.refit_every=40",
-    "legion.refit_samples=120",
-    "legion.compare_z_modes=false",
-    "legion.heads=4",
-]
+SMOKE = SMOKE_LEGION + ["legion.heads=4"]
 
 
 def test_a_run_with_heads_gives_components_slots_and_resumes_bit_for_bit(tmp_path, monkeypatch):
     cfg = resolve_config("smoke", SMOKE)
-    reference = tmp_path / "reference"
-    learner = make_learner(cfg, reference)
+    learner = make_learner(cfg, tmp_path / "first")
     learner.train()
     router = learner.method.router
     assert isinstance(learner.sac.actor, KnowledgeHeads) and router.owner
     assert set(router.owner.values()) <= set(range(4))
-    out = tmp_path / "run"
-    learner = make_learner(cfg, out)
-    signal_at_step(monkeypatch, learner, 130, signal.SIGTERM)
-    with pytest.raises(TrainingStopped):
-        learner.train()
-    resumed = make_learner(cfg, out, resume=True)
-    resumed.train()
+    resumed = assert_resumes_bit_for_bit(cfg, tmp_path, monkeypatch)
     assert resumed.method.router.owner == router.owner
-    assert read_csv(out / "eval.csv") == read_csv(reference / "eval.csv")
-    assert training_rows(out) == training_rows(reference)

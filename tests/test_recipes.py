@@ -4,7 +4,6 @@ under every lifelong and multi-task method, resumed bit for bit after SIGTERM.""
 
 import io
 import math
-import signal
 
 import pytest
 import torch
@@ -21,10 +20,10 @@ from legion.agents.networks import (
 from legion.agents.sac import SAC, SACConfig
 from legion.errors import LegionError
 from legion.train.config import resolve_config
-from legion.train.lifelong import TrainingStopped, make_learner
+from legion.train.lifelong import make_learner
 from legion.train.recipes import RECIPES as NAMED
 from legion.train.recipes import override_text
-from runtools import read_csv, signal_at_step, slow_but, training_rows
+from runtools import SMOKE_STREAM, assert_resumes_bit_for_bit, read_csv, slow_but
 from sactools import batch, grads_of
 
 #: Each recipe as ``sac.`` settings; every one of them is exercised below.
@@ -229,22 +228,7 @@ def test_resets_come_every_reset_every_updates(monkeypatch):
 # ---------------------------------------------------------------------- every method
 
 #: Two tasks of 100 steps: each recipe's smoke stream under a method, in about 3 s.
-SMOKE = [
-    "stream=reach,drawer-close",
-    "steps_per_task=100",
-    "warmup_steps=50",
-    "episode_steps=50",
-    "eval_every=100",
-    "eval_layouts=1",
-    "checkpoint_every=100",
-    "log_every=50",
-    "threads=1",
-    "progress=false",
-    "tensorboard=false",
-    "sac.hidden=16",
-    "sac.batch_size=16",
-    "replay.record_every=25",
-]
+SMOKE = SMOKE_STREAM
 #: The methods every recipe runs under in the default suite (FiLM on every style: above);
 #: the rest are marked slow.
 QUICK_METHODS = {"legion", "packnet"}
@@ -278,16 +262,7 @@ def test_every_recipe_runs_a_smoke_stream_under_every_method(tmp_path, recipe, a
 @pytest.mark.parametrize("recipe", slow_but(["simba", "crossq", "resets"], "crossq"))
 def test_a_recipe_run_stopped_by_sigterm_resumes_bit_for_bit(tmp_path, monkeypatch, recipe):
     cfg = resolve_config("smoke", SMOKE + overrides(recipe) + ["agent=legion"])
-    reference = tmp_path / "reference"
-    make_learner(cfg, reference).train()
-    out = tmp_path / "run"
-    learner = make_learner(cfg, out)
-    signal_at_step(monkeypatch, learner, 120, signal.SIGTERM)
-    with pytest.raises(TrainingStopped):
-        learner.train()
-    make_learner(cfg, out, resume=True).train()
-    assert read_csv(out / "eval.csv") == read_csv(reference / "eval.csv")
-    assert training_rows(out) == training_rows(reference)
+    assert_resumes_bit_for_bit(cfg, tmp_path, monkeypatch, at=120)
 
 
 # ---------------------------------------------------------------------- named recipes

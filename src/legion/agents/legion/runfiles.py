@@ -40,12 +40,17 @@ def append_upstream_row(run_dir: Path, step: int, task: str, mean: list[float], 
 def write_z_modes(run_dir: Path, rows: list[dict[str, Any]]) -> None:
     """``z_modes.csv`` (every comparison row) and ``z_modes.json`` (their summary)."""
     path = Path(run_dir) / "z_modes.csv"
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(ZMODE_FIELDS)
-        for r in rows:
-            w.writerow([r[k] if k != "success" else f"{r[k]:.6g}" for k in ZMODE_FIELDS])
+    _write_rows(path, ZMODE_FIELDS, rows)
     atomic_write_json(path.with_name("z_modes.json"), z_mode_summary(rows))
+
+
+def _write_rows(path: Path, fields: tuple[str, ...], rows: list[dict[str, Any]]) -> None:
+    """A whole CSV of ``rows`` under ``fields`` (success to 6 significant digits), atomically."""
+    with atomic_open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(fields)
+        for r in rows:
+            w.writerow([r[k] if k != "success" else f"{r[k]:.6g}" for k in fields])
 
 
 PROBE_FIELDS = (
@@ -61,12 +66,7 @@ PROBE_FIELDS = (
 
 def write_probe(run_dir: Path, rows: list[dict[str, Any]]) -> None:
     """``probe.csv``: every task's success under every seen task's latent, at every task end."""
-    path = Path(run_dir) / "probe.csv"
-    with atomic_open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(PROBE_FIELDS)
-        for r in rows:
-            w.writerow([r[k] if k != "success" else f"{r[k]:.6g}" for k in PROBE_FIELDS])
+    _write_rows(Path(run_dir) / "probe.csv", PROBE_FIELDS, rows)
 
 
 def z_mode_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
