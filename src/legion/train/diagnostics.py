@@ -118,14 +118,10 @@ class Diagnostics:
         self.learner = learner
         cfg = learner.cfg
         k = cfg.diagnostic_episodes
+        from legion.train.lifelong import evaluator_options
+
         common = dict(
-            obs_layout=cfg.obs_layout,
-            seed=cfg.seed,
-            noise_seed=cfg.eval_seed,
-            max_episode_steps=cfg.episode_steps,
-            stop_on_success=False,
-            discount=cfg.sac.gamma,
-            catalogue=learner.catalogue,
+            evaluator_options(cfg, learner.catalogue), stop_on_success=False, discount=cfg.sac.gamma
         )
         if learner.eval_layouts is not None:
             layouts = {t: v[:k] for t, v in learner.eval_layouts.items()}

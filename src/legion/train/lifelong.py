@@ -564,6 +564,17 @@ class Learner:
         self.run.log(f"resumed from {path.name} at step {self.pos.global_step:,}")
 
 
+def evaluator_options(cfg: TrainConfig, catalogue) -> dict[str, Any]:
+    """What every evaluator of a run shares: observation layout, seeds, episode length."""
+    return dict(
+        obs_layout=cfg.obs_layout,
+        seed=cfg.seed,
+        noise_seed=cfg.eval_seed,
+        max_episode_steps=cfg.episode_steps,
+        catalogue=catalogue,
+    )
+
+
 def make_evaluators(
     cfg: TrainConfig, tasks: tuple[str, ...], catalogue
 ) -> tuple[dict[str, np.ndarray] | None, Evaluator, Evaluator | None]:
@@ -575,13 +586,7 @@ def make_evaluators(
     ``eval_protocol=training``: ``eval_episodes`` episodes of the training layout(s), no
     held-out layouts.
     """
-    common = dict(
-        obs_layout=cfg.obs_layout,
-        seed=cfg.seed,
-        noise_seed=cfg.eval_seed,
-        max_episode_steps=cfg.episode_steps,
-        catalogue=catalogue,
-    )
+    common = evaluator_options(cfg, catalogue)
     if cfg.eval_protocol == "training":
         ev = Evaluator(tasks, episodes=cfg.eval_episodes, layout_mode=cfg.layout_mode, **common)
         return None, ev, None
