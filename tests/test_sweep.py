@@ -204,3 +204,34 @@ def test_the_live_table_shows_running_trials(tmp_path):
     tables = [x for x in lines if x.startswith("trial ")]
     assert any("running" in t for t in tables), "a table while the trial ran"
     assert "done" in tables[-1]
+
+
+def test_on_a_terminal_the_table_stays_below_the_events_and_is_redrawn_in_place():
+    import io
+
+    from legion.sweep.live import LiveLog
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    term = Terminal()
+    live = LiveLog(term)
+    live.table("trial  state\na      queued\n1 queued")
+    live.line("start a")
+    live.table("trial  state\na      running\n1 running")
+    out = term.getvalue()
+    up = "\x1b[3F\x1b[J"  # the three lines of the table, erased before each redraw
+    assert out == (
+        "trial  state\na      queued\n1 queued\n"
+        + up
+        + "start a\ntrial  state\na      queued\n1 queued\n"
+        + up
+        + "trial  state\na      running\n1 running\n"
+    )
+    pipe = io.StringIO()
+    plain = LiveLog(pipe)
+    plain.table("t")
+    plain.line("e")
+    plain.table("t2")
+    assert pipe.getvalue() == "t\ne\nt2\n"  # no escape codes into a file

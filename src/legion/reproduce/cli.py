@@ -37,6 +37,7 @@ def _reproduce(args: argparse.Namespace) -> int:
     from legion.reproduce.build import build, copy_results, plan
     from legion.reproduce.experiments import EXPERIMENTS, get_experiment
     from legion.sweep.cli import backend_from_args
+    from legion.sweep.live import LiveLog
     from legion.sweep.run import run_sweep
     from legion.sweep.trials import trial_argv
 
@@ -64,7 +65,8 @@ def _reproduce(args: argparse.Namespace) -> int:
             print(" ".join(["legion", *trial_argv(spec, trial)[3:]]))
         return 0
     if not args.build_only:
-        outcome = run_sweep(spec, root, backend_from_args(args, root))
+        live = LiveLog()
+        outcome = run_sweep(spec, root, backend_from_args(args, root), live.line, table=live.table)
         copy_results(root / "results", results)
         if not all(c == 0 for c in outcome["codes"].values()):
             print("some trials failed; the report is built from the finished ones")

@@ -35,6 +35,7 @@ def add_backend_arguments(p: argparse.ArgumentParser) -> None:
 
 def _sweep(args: argparse.Namespace) -> int:
     from legion.errors import LegionError
+    from legion.sweep.live import LiveLog
     from legion.sweep.run import run_sweep, sweep_status
     from legion.sweep.spec import load_spec
     from legion.sweep.trials import trial_argv
@@ -50,7 +51,8 @@ def _sweep(args: argparse.Namespace) -> int:
         for trial in spec.trials(root):
             print(" ".join(["legion", *trial_argv(spec, trial)[3:]]))
         return 0
-    result = run_sweep(spec, root, backend_from_args(args, root))
+    live = LiveLog()
+    result = run_sweep(spec, root, backend_from_args(args, root), live.line, table=live.table)
     return 0 if all(c == 0 for c in result["codes"].values()) else 1
 
 

@@ -49,13 +49,20 @@ def prepare(spec: SweepSpec, root: Path, backend: str) -> list[Trial]:
 
 
 def run_sweep(
-    spec: SweepSpec, root: Path, backend: Backend, log=print, every_s: float = 300.0
+    spec: SweepSpec,
+    root: Path,
+    backend: Backend,
+    log=print,
+    every_s: float = 300.0,
+    table=None,
 ) -> dict[str, Any]:
-    """Run every trial on ``backend``; log each event, and the status table at the start,
-    every ``every_s`` seconds while trials run, and at the end; then gather."""
+    """Run every trial on ``backend``; ``log`` each event, and ``table`` (default ``log``) the
+    status table at the start, every ``every_s`` seconds while trials run, and at the end;
+    then gather."""
+    table = table or log
     trials = prepare(spec, root, backend.name)
     log(f"sweep {spec.name}: {len(trials)} trials on {backend.name}, folder {root}")
-    log(status_table([trial_status(t) for t in trials]))
+    table(status_table([trial_status(t) for t in trials]))
     t0 = last = time.time()
     running: set[str] = set()
 
@@ -64,7 +71,7 @@ def run_sweep(
         if trial is None:  # a backend's periodic tick
             if time.time() - last >= every_s:
                 last = time.time()
-                log(status_table([trial_status(t, t.name in running) for t in trials]))
+                table(status_table([trial_status(t, t.name in running) for t in trials]))
             return
         if event == "start":
             running.add(trial.name)
@@ -74,7 +81,7 @@ def run_sweep(
 
     codes = backend.run(spec, trials, on_event)
     index = gather(spec, root, trials)
-    log(status_table([trial_status(t) for t in trials]))
+    table(status_table([trial_status(t) for t in trials]))
     results = root / "results"
     log(f"{time.time() - t0:.0f} s; results in {results} (legion report {results}/*.json)")
     return {"codes": codes, "index": index}
