@@ -13,6 +13,7 @@ orders        easy-to-hard, reverse and random orders, LEGION and fine-tuning   
 fewshot       five tasks x three loops; eq. (4) between exposures (Ext. Table 2)  11.96 %, 21.36 %
 loop-twice    the stream twice; does the knowledge space reuse components (3f)    K unchanged
 ablations     no knowledge space / language / generative modules, hard assignment  Suppl. 3.3-3.4
+remedies      LEGION + cloning / heads / balanced replay, beside PackNet, memory  F 0.00
 multitask     LEGION against MT-SAC, FiLM and CARE, all tasks at once             0.94
 ============  ==================================================================  ==========
 
@@ -402,13 +403,13 @@ ABLATIONS = {
 }
 
 
-def ablation_of(e: Entry) -> str:
-    """The trial's variant of :data:`ABLATIONS` (its sweep's ``variants`` axis)."""
+def variant_of(e: Entry) -> str:
+    """The trial's variant (its sweep's ``variants`` axis: :data:`ABLATIONS`, :data:`REMEDIES`)."""
     return e.settings.get("variant", "full")
 
 
 def _ablation_tables(entries: list[Entry]) -> list[Table]:
-    groups = by(entries, ablation_of)
+    groups = by(entries, variant_of)
     out = [
         _method_table(
             "LEGION and its ablations", groups, "Mean over seeds, 95 % bootstrap interval."
@@ -419,7 +420,7 @@ def _ablation_tables(entries: list[Entry]) -> list[Table]:
 
 
 def _ablation_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
-    groups = by(entries, ablation_of)
+    groups = by(entries, variant_of)
     out = []
     for name, es in groups.items():
         if name == "full" or "full" not in groups:
@@ -439,6 +440,64 @@ def _ablation_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
             )
         )
     return out
+
+
+# ---------------------------------------------------------------------- remedies
+
+#: LEGION's remedies for forgetting, each on top of the paper's method, beside the baselines
+#: it must beat (issue "LEGION keeps what it learns"); every run measures its diagnostics.
+REMEDIES = {
+    "legion": ["agent=legion"],
+    "legion+clone": ["agent=legion", "legion.clone_weight=1.0"],
+    "legion+clone-task": ["agent=legion", "legion.clone_weight=1.0", "legion.clone_index=task"],
+    "legion+clone+critic": [
+        "agent=legion",
+        "legion.clone_weight=1.0",
+        "legion.clone_critic_weight=1.0",
+    ],
+    "legion+heads": ["agent=legion", "legion.heads=8"],
+    "legion+balanced": ["agent=legion", "replay.policy=balanced"],
+    "packnet": ["agent=packnet"],
+    "perfect-memory": ["agent=perfect-memory"],
+    "finetune": ["agent=finetune"],
+}
+
+
+def _remedy_tables(entries: list[Entry]) -> list[Table]:
+    groups = by(entries, variant_of)
+    note = (
+        "Mean over seeds, 95 % bootstrap interval. Every run also wrote diagnostics.csv (value "
+        "error, action drift, gradient cosines) and probe.csv at every task end."
+    )
+    out = [_method_table("LEGION's remedies and the baselines", groups, note)]
+    p = _paired_table("Paired against the paper's LEGION", groups, "legion")
+    return out + ([p] if p else [])
+
+
+def _remedy_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
+    groups = by(entries, variant_of)
+    legion = {k: v for k, v in groups.items() if k.startswith("legion")}
+    if not legion:
+        return []
+    best = max(legion, key=lambda k: np.mean([e.final for e in legion[k]]))
+    final = ci([e.final for e in legion[best]])
+    forget = ci([e.loop_metric("mean_forgetting") for e in legion[best]])
+    return [
+        HeadlineRow(
+            "remedies",
+            f"best variant ({best}) P(T)",
+            "0.84",
+            fmt_ci(final),
+            verdict(0.84, final, scale),
+        ),
+        HeadlineRow(
+            "remedies",
+            f"best variant ({best}) forgetting",
+            "0.00",
+            fmt_ci(forget),
+            verdict(0.0, forget, scale),
+        ),
+    ]
 
 
 # ---------------------------------------------------------------------- multitask
@@ -605,6 +664,38 @@ EXPERIMENTS: dict[str, Experiment] = {
             },
             _ablation_tables,
             _ablation_headline,
+            reference="legion",
+        ),
+        Experiment(
+            "remedies",
+            "LEGION's remedies for forgetting",
+            "Table 1: forgetting 0.00 for LEGION; the aim here is LEGION's best variant above "
+            "PackNet and perfect memory in P(T), forgetting at most 0.05.",
+            {
+                "cpu": {
+                    "preset": CPU_PRESET,
+                    "grid": {"seed": [0, 1, 2]},
+                    "variants": REMEDIES,
+                    "overrides": [
+                        f"stream={CPU_STREAM}",
+                        "diagnostics=true",
+                        "legion.probe_every_task=true",
+                        *CPU_COMMON,
+                    ],
+                },
+                "paper": {
+                    "preset": "paper",
+                    "grid": {"seed": [0, 1, 2, 3, 4]},
+                    "variants": REMEDIES,
+                    "overrides": [
+                        "diagnostics=true",
+                        "legion.probe_every_task=true",
+                        *PAPER_COMMON,
+                    ],
+                },
+            },
+            _remedy_tables,
+            _remedy_headline,
             reference="legion",
         ),
         Experiment(
