@@ -180,8 +180,11 @@ def _paired_table(title: str, groups: dict[str, list[Entry]], ref: str) -> Table
             continue
         inside = d.ci_low <= 0.0 <= d.ci_high
         rows.append([name, str(len(seeds)), fmt_ci(d), "inside the noise" if inside else "outside"])
-    note = f"Per-seed P(T) of each method minus {ref}'s on the same seeds; bootstrap over pairs."
-    return Table(title, ["method", "pairs", f"Δ P(T) vs {ref}", "0 in the interval"], rows, note)
+    note = (
+        f"Per-seed P(T) of each method minus {ref}'s on the same seeds, with a bootstrap over "
+        "the pairs (legion.metrics.paired_difference); inside the noise: 0 is in the interval."
+    )
+    return Table(title, ["method", "pairs", f"Δ P(T) vs {ref}", "difference"], rows, note)
 
 
 # ---------------------------------------------------------------------- main
