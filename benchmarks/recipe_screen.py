@@ -120,7 +120,7 @@ def read_cell(path: Path, task: str) -> tuple[list[tuple[int, float]], dict]:
 
 
 def gather(args: argparse.Namespace, cells: list[tuple[str, str, int]]) -> list[dict]:
-    from legion.metrics.statistics import interval_estimates
+    from legion.metrics.statistics import interval_estimates, paired_difference
 
     args.results.mkdir(parents=True, exist_ok=True)
     rows, curves = [], []
@@ -195,6 +195,12 @@ def gather(args: argparse.Namespace, cells: list[tuple[str, str, int]]) -> list[
     if scores:
         for recipe, est in interval_estimates(scores).items():
             table[recipe]["all_tasks"] = {k: e.to_dict() for k, e in est.items()}
+        # every recipe against plain on the same (task, seed) cells: layouts and seeds shared
+        if "plain" in scores:
+            for recipe, sc in scores.items():
+                if recipe != "plain" and sc.shape == scores["plain"].shape:
+                    d = paired_difference(sc.ravel(), scores["plain"].ravel())
+                    table[recipe]["vs_plain"] = d.to_dict()
     record = {
         "command": "python " + " ".join(sys.argv),
         "date": now(),
