@@ -31,23 +31,23 @@ from legion.reproduce.experiments import (
 )
 
 
-def load_entries(results: Path) -> list[Entry]:
-    """The finished trials of a gathered sweep (``index.json`` and the summaries beside it)."""
+def read_index(results: Path) -> list[tuple[dict[str, Any], Path]]:
+    """The finished trials of a gathered sweep: (grid settings, summary file) from
+    ``index.json``."""
     index_file = Path(results) / "index.json"
     if not index_file.is_file():
         raise LegionError(f"{results}: no index.json (gather a sweep into it first)")
     index = json.loads(index_file.read_text())
-    out = []
-    for t in index["trials"]:
-        if t.get("summary"):
-            summary = json.loads((Path(results) / t["summary"]).read_text())
-            out.append(Entry(dict(t["settings"]), summary))
-    return out
+    return [
+        (dict(t["settings"]), Path(results) / t["summary"])
+        for t in index["trials"]
+        if t.get("summary")
+    ]
 
 
-def summary_files(results: Path) -> list[Path]:
-    index = json.loads((Path(results) / "index.json").read_text())
-    return [Path(results) / t["summary"] for t in index["trials"] if t.get("summary")]
+def load_entries(results: Path) -> list[Entry]:
+    """The finished trials of a gathered sweep with their run summaries."""
+    return [Entry(settings, json.loads(f.read_text())) for settings, f in read_index(results)]
 
 
 def headline_table(rows: list[HeadlineRow]) -> Table:
@@ -79,7 +79,7 @@ def build(
         title=f"{experiment.title} ({experiment.name}, {scale} scale)",
         reference=experiment.reference,
     )
-    report = make_report(load_runs(summary_files(results)), options)
+    report = make_report(load_runs([f for _, f in read_index(results)]), options)
     spec = experiment.spec(scale)
     report.sections.insert(
         0,

@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from legion.agents.legion.model import gaussian_log_scores
-from legion.agents.networks import EnsembleLinear, EnsembleMLP
+from legion.agents.networks import EnsembleLinear, EnsembleMLP, reset_parameters
 
 
 class HeadRouter:
@@ -135,8 +135,6 @@ class KnowledgeHeads(nn.Module):
     @torch.no_grad()
     def reset_parameters(self) -> None:
         """Hidden layers drawn anew and one new output layer copied into every slot."""
-        from legion.agents.networks import reset_parameters
-
         reset_parameters(self.trunk)
         layer = EnsembleLinear(self.ensemble, self.weight.shape[2], self.weight.shape[3])
         self.weight.copy_(layer.weight.to(self.weight.device).expand_as(self.weight))
