@@ -168,15 +168,6 @@ def _out_dir(args: argparse.Namespace, plan) -> Path:
     return base / f"{stamp}-{plan.name}"
 
 
-def _embeddings(policy, pairs: list[tuple[str, str]], encoder: str) -> list | None:
-    """The instructions' embeddings for a policy that reads them, else None."""
-    if not getattr(policy, "uses_language", False):
-        return None
-    from legion.language.embeddings import embed
-
-    return list(embed([i for _, i in pairs], encoder))
-
-
 def _timeline(args: argparse.Namespace, record, out: Path) -> None:
     from legion.compose.render import plot_timeline
     from legion.errors import LegionError
@@ -191,6 +182,7 @@ def _timeline(args: argparse.Namespace, record, out: Path) -> None:
 
 def _execute(args: argparse.Namespace, plan, steps, planned: dict) -> int:
     from legion.compose.executor import Executor, write_record
+    from legion.compose.measure import instruction_embeddings
     from legion.compose.policies import load_policy
     from legion.compose.render import RenderUnavailable, VideoRecorder
 
@@ -205,7 +197,7 @@ def _execute(args: argparse.Namespace, plan, steps, planned: dict) -> int:
         plan.scene, tasks, policy, seed=args.seed, max_steps=args.max_steps, recorder=recorder
     )
     pairs = [(s.task, plan.instruction(s)) for s in steps]
-    embeddings = _embeddings(policy, pairs, args.encoder)
+    embeddings = instruction_embeddings(policy, pairs, args.encoder)
     if recorder is not None:
         try:
             recorder.open(executor.session.model)
@@ -258,30 +250,22 @@ def _execute_orders(args: argparse.Namespace, plan, order: str | list[str]) -> i
 
 def _measure(args: argparse.Namespace, plan, policy, seeds: list[int], runs: list, out: Path):
     """One policy over every repetition: ``out/NN/record.json`` each, and their summary."""
-    from legion.compose.executor import Executor, write_record
-    from legion.compose.measure import summarise
+    from legion.compose.measure import measure_orders
 
-    executor = Executor(plan.scene, [s.task for s in plan.steps], policy, max_steps=args.max_steps)
-    pairs = [(s.task, plan.instruction(s)) for s in plan.steps]
-    vectors = _embeddings(policy, pairs, args.encoder)
-    by_id = None if vectors is None else dict(zip([s.id for s in plan.steps], vectors))
-    records, files = [], []
-    for i, (seed, steps) in enumerate(zip(seeds, runs), 1):
-        executor.seed = seed
-        embeddings = None if by_id is None else [by_id[s.id] for s in steps]
-        record = executor.run(
-            [(s.task, plan.instruction(s)) for s in steps],
-            command=args.command,
-            plan=plan.name,
-            embeddings=embeddings,
-        )
-        folder = out / f"{i:02d}"
+    def on_record(i: int, record, folder: Path, ids: list[str]) -> None:
         _timeline(args, record, folder)
-        files.append(write_record(record, folder))
-        records.append(record)
-        _note(args, _order_line(i, record, [s.id for s in steps]))
-    return summarise(
-        records, [[s.id for s in steps] for steps in runs], [s.id for s in plan.steps], files
+        _note(args, _order_line(i, record, ids))
+
+    return measure_orders(
+        plan,
+        policy,
+        seeds,
+        runs,
+        out,
+        command=args.command,
+        max_steps=args.max_steps,
+        encoder=args.encoder,
+        on_record=on_record,
     )
 
 

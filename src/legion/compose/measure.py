@@ -20,12 +20,12 @@ from __future__ import annotations
 
 import csv
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from legion.compose.executor import CommandRecord
+from legion.compose.executor import MAX_SUBTASK_STEPS, CommandRecord, Executor, write_record
 
 #: The row names of the two whole-command rows of the table and the CSV.
 MEAN_ROW = "subtasks (mean)"
@@ -199,3 +199,53 @@ def write_summaries(summaries: Sequence[OrdersSummary], folder: Path) -> dict[st
         csv.writer(f).writerows(csv_rows(summaries))
     paths["md"].write_text(markdown_table(summaries), "utf-8")
     return paths
+
+
+def instruction_embeddings(policy: Any, pairs: Sequence[tuple[str, str]], encoder: str):
+    """The instructions' embeddings (``pairs``: task, instruction) for a policy that reads
+    them (``policy.uses_language``), else None."""
+    if not getattr(policy, "uses_language", False):
+        return None
+    from legion.language.embeddings import embed
+
+    return list(embed([i for _, i in pairs], encoder))
+
+
+def measure_orders(
+    plan: Any,
+    policy: Any,
+    seeds: Sequence[int],
+    runs: Sequence[Sequence[Any]],
+    out: Path,
+    *,
+    command: str | None,
+    max_steps: int = MAX_SUBTASK_STEPS,
+    encoder: str = "minilm",
+    on_record: Callable[[int, CommandRecord, Path, list[str]], None] | None = None,
+) -> OrdersSummary:
+    """Run ``plan`` once per repetition ``i`` (seed ``seeds[i]``, its steps ``runs[i]``, as
+    ``plan.ordered`` gives them) with ``policy``, writing ``out/NN/record.json`` each, and
+    tally them (:func:`summarise`). ``on_record(i, record, folder, ids)`` is called after
+    every repetition (the command line prints a line and plots the timeline there)."""
+    executor = Executor(plan.scene, [s.task for s in plan.steps], policy, max_steps=max_steps)
+    pairs = [(s.task, plan.instruction(s)) for s in plan.steps]
+    vectors = instruction_embeddings(policy, pairs, encoder)
+    by_id = None if vectors is None else dict(zip([s.id for s in plan.steps], vectors))
+    records, files = [], []
+    for i, (seed, steps) in enumerate(zip(seeds, runs), 1):
+        executor.seed = seed
+        embeddings = None if by_id is None else [by_id[s.id] for s in steps]
+        record = executor.run(
+            [(s.task, plan.instruction(s)) for s in steps],
+            command=command,
+            plan=plan.name,
+            embeddings=embeddings,
+        )
+        folder = Path(out) / f"{i:02d}"
+        if on_record is not None:
+            on_record(i, record, folder, [s.id for s in steps])
+        files.append(write_record(record, folder))
+        records.append(record)
+    return summarise(
+        records, [[s.id for s in steps] for steps in runs], [s.id for s in plan.steps], files
+    )

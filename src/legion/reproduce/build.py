@@ -46,8 +46,32 @@ def read_index(results: Path) -> list[tuple[dict[str, Any], Path]]:
 
 
 def load_entries(results: Path) -> list[Entry]:
-    """The finished trials of a gathered sweep with their run summaries."""
-    return [Entry(settings, json.loads(f.read_text())) for settings, f in read_index(results)]
+    """The finished trials of a gathered sweep with their run summaries, and what was
+    measured after training (``TRIAL.KIND.json`` beside ``TRIAL.json``) as their extras."""
+    entries = []
+    for settings, f in read_index(results):
+        extras = {
+            g.name[len(f.stem) + 1 : -len(".json")]: json.loads(g.read_text())
+            for g in sorted(f.parent.glob(f"{f.stem}.*.json"))
+        }
+        entries.append(Entry(settings, json.loads(f.read_text()), extras))
+    return entries
+
+
+def measure_after(experiment: Experiment, scale: str, root: Path, log=print) -> list[Path]:
+    """The experiment's measurement after training (:attr:`Experiment.after`) of every
+    finished trial of its sweep in ``root`` that has none yet, into ``root/results``."""
+    if experiment.after is None:
+        return []
+    if experiment.after != "compose":
+        raise LegionError(f"{experiment.name}: unknown measurement {experiment.after!r}")
+    from legion.reproduce.commands import measure_trials
+    from legion.sweep.trials import finished
+
+    trials = experiment.spec(scale).trials(Path(root))
+    done = [(t.name, t.out) for t in trials if finished(t)]
+    (root / "results").mkdir(parents=True, exist_ok=True)
+    return measure_trials(done, root / "results", log)
 
 
 def headline_table(rows: list[HeadlineRow]) -> Table:

@@ -18,7 +18,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--build-only rebuilds the report from committed summaries without training.",
     )
     p.add_argument(
-        "name", nargs="?", help="main, orders, fewshot, loop-twice, ablations, multitask"
+        "name",
+        nargs="?",
+        help="main, orders, fewshot, loop-twice, ablations, remedies, multitask, long-horizon",
     )
     p.add_argument("--scale", choices=["cpu", "paper"], default="cpu")
     p.add_argument("--list", action="store_true", help="list the experiments")
@@ -34,7 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _reproduce(args: argparse.Namespace) -> int:
     from legion.errors import LegionError
-    from legion.reproduce.build import build, copy_results, plan
+    from legion.reproduce.build import build, copy_results, measure_after, plan
     from legion.reproduce.experiments import EXPERIMENTS, get_experiment
     from legion.sweep.cli import backend_from_args
     from legion.sweep.live import LiveLog
@@ -67,6 +69,7 @@ def _reproduce(args: argparse.Namespace) -> int:
     if not args.build_only:
         live = LiveLog()
         outcome = run_sweep(spec, root, backend_from_args(args, root), live.line, table=live.table)
+        measure_after(exp, args.scale, root, live.line)
         copy_results(root / "results", results)
         if not all(c == 0 for c in outcome["codes"].values()):
             print("some trials failed; the report is built from the finished ones")

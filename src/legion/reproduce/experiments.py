@@ -15,6 +15,7 @@ loop-twice    the stream twice; does the knowledge space reuse components (3f)  
 ablations     no knowledge space / language / generative modules, hard assignment  Suppl. 3.3-3.4
 remedies      LEGION + cloning / heads / balanced replay, beside PackNet, memory  F 0.00
 multitask     LEGION against MT-SAC, FiLM and CARE, all tasks at once             0.94
+long-horizon  table- and coffee-scene streams, then their commands over orders    videos only
 ============  ==================================================================  ==========
 
 The ``cpu`` scale runs on :data:`CPU_PRESET` over :data:`CPU_TASKS`; the verdict of a ``cpu``
@@ -37,6 +38,7 @@ from legion.metrics.aggregate import aggregate_seeds
 from legion.metrics.statistics import paired_difference
 from legion.report.tables import Table, fmt_ci
 from legion.sweep.spec import SweepSpec
+from legion.train.config import TABLE_STREAM
 
 SCALES = ("cpu", "paper")
 #: The preset and tasks of the ``cpu`` scale (one place to move it to another CPU stream).
@@ -52,6 +54,8 @@ class Entry:
 
     settings: dict[str, str]
     summary: dict[str, Any]
+    extras: dict[str, Any] = field(default_factory=dict)
+    """Measurements after training, by kind (``compose``: :mod:`legion.reproduce.commands`)."""
 
     @property
     def seed(self) -> int:
@@ -101,6 +105,9 @@ class Experiment:
     reference: str | None = None
     """The method the report's paired comparisons are against."""
     notes: list[str] = field(default_factory=list)
+    after: str | None = None
+    """A measurement of every finished trial after training (``compose``: the scene's
+    long-horizon command, :mod:`legion.reproduce.commands`)."""
 
     def spec(self, scale: str) -> SweepSpec:
         if scale not in self.grids:
@@ -527,12 +534,115 @@ def _multitask_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
     ]
 
 
+# ---------------------------------------------------------------------- long-horizon
+
+
+def fresh_rate(steps: list[dict[str, Any]]) -> float:
+    """Subtask success without the subtasks already done at their first step (a drawer that
+    is still closed after a failed drawer-open counts neither way)."""
+    runs = sum(s["runs"] - s["at_first_step"] for s in steps)
+    hits = sum(s["successes"] - s["at_first_step"] for s in steps)
+    return hits / runs if runs else math.nan
+
+
+def _commands(entries: list[Entry]) -> dict[str, list[Entry]]:
+    measured = [e for e in entries if "compose" in e.extras]
+    return by(measured, lambda e: e.extras["compose"]["command"])
+
+
+def _long_horizon_tables(entries: list[Entry]) -> list[Table]:
+    rows, per_step = [], []
+    for command, es in _commands(entries).items():
+        order = es[0].extras["compose"]["order"]
+        for agent, group in by(es, lambda e: e.agent).items():
+            data = [e.extras["compose"] for e in group]
+            rows.append(
+                [
+                    command,
+                    order,
+                    agent,
+                    str(len(group)),
+                    fmt_ci(ci([d["command_success_rate"] for d in data])),
+                    fmt_ci(ci([d["subtask_success"] for d in data])),
+                    fmt_ci(ci([fresh_rate(d["steps"]) for d in data])),
+                ]
+            )
+        expert = es[0].extras["compose"].get("upper_bound")
+        if expert:
+            rows.append(
+                [
+                    command,
+                    order,
+                    "scripted experts (upper bound)",
+                    "-",
+                    f"{expert['command_success_rate']:.2f}",
+                    f"{expert['subtask_success']:.2f}",
+                    f"{fresh_rate(expert['steps']):.2f}",
+                ]
+            )
+        agents = by(es, lambda e: e.agent)
+        for i, step in enumerate(es[0].extras["compose"]["steps"]):
+            cells = [command, step["task"]]
+            for group in agents.values():
+                rates = [fresh_rate([e.extras["compose"]["steps"][i]]) for e in group]
+                cells.append(fmt_ci(ci(rates)))
+            cells.append(f"{fresh_rate([expert['steps'][i]]):.2f}" if expert else "NA")
+            per_step.append(cells)
+    if not rows:
+        return []
+    n = next(iter(_commands(entries).values()))[0].extras["compose"]["commands"]
+    note = (
+        f"Each trained agent runs its scene's command {n} times (repetition i: seed i, its "
+        "layout and, in random order, its order); mean over training seeds of the per-agent "
+        "rates, 95 % bootstrap interval. 'Not yet done' leaves out the subtasks whose success "
+        "held at their first step, before the agent acted. The scripted experts ran the same "
+        "seeds and orders once."
+    )
+    header = ["command", "order", "agent", "seeds", "whole command", "subtasks", "not yet done"]
+    out = [Table("Long-horizon commands with the trained agents", header, rows, note)]
+    agents = list(by([e for es in _commands(entries).values() for e in es], lambda e: e.agent))
+    step_note = "Success per subtask, leaving out those already done at their first step."
+    out.append(
+        Table(
+            "Per subtask",
+            ["command", "subtask", *agents, "experts"],
+            [c for c in per_step if len(c) == len(agents) + 3],
+            step_note,
+        )
+    )
+    return out
+
+
+def _long_horizon_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
+    rows = []
+    for command, es in _commands(entries).items():
+        legion = [e for e in es if e.agent == "legion"]
+        if not legion:
+            continue
+        est = ci([e.extras["compose"]["command_success_rate"] for e in legion])
+        rows.append(
+            HeadlineRow(
+                "long-horizon",
+                f"LEGION {command!r} ({legion[0].extras['compose']['order']} order)",
+                "shown on a robot (videos); no rate",
+                fmt_ci(est),
+                "not comparable (the paper gives demonstrations, not a success rate)",
+            )
+        )
+    return rows
+
+
 # ---------------------------------------------------------------------- the registry
 
 CPU_STREAM = ",".join(CPU_TASKS)
 CPU_COMMON = ["layout_mode=random", "eval_protocol=heldout", "tensorboard=false"]
 PAPER_COMMON = ["tensorboard=false"]
 LIFELONG = ["finetune", "perfect-memory", "packnet", "ewc", "l2", "agem", "legion"]
+#: The long-horizon recipe's streams: the subtasks of each scene's command.
+SCENE_STREAMS = [
+    ",".join(TABLE_STREAM),
+    "coffee/coffee-push,coffee/coffee-button,coffee/coffee-pull",
+]
 
 
 EXPERIMENTS: dict[str, Experiment] = {
@@ -721,6 +831,41 @@ EXPERIMENTS: dict[str, Experiment] = {
             _multitask_tables,
             _multitask_headline,
             reference="legion",
+        ),
+        Experiment(
+            "long-horizon",
+            "Long-horizon commands",
+            "Results, 'Long-horizon tasks': the deployed agent completes 'clean the table' "
+            "(seven subtasks) in the given and in random orders, and 'make the coffee' in its "
+            "strict order (Supplementary Videos 1-2, Section 3.2); demonstrations, no rate.",
+            {
+                "cpu": {
+                    "preset": "table-stream",
+                    "grid": {
+                        "agent": ["legion", "finetune"],
+                        "stream": SCENE_STREAMS,
+                        "seed": [0, 1, 2],
+                    },
+                    "overrides": ["steps_per_task=15000", *CPU_COMMON],
+                },
+                "paper": {
+                    "preset": "paper",
+                    "grid": {
+                        "agent": ["legion", "finetune"],
+                        "stream": SCENE_STREAMS,
+                        "seed": [0, 1, 2, 3, 4],
+                    },
+                    "overrides": PAPER_COMMON,
+                },
+            },
+            _long_horizon_tables,
+            _long_horizon_headline,
+            notes=[
+                "After training, every agent runs its scene's command ten times "
+                "(legion.reproduce.commands: 'clean the table' in random orders, 'make the "
+                "coffee' in its strict order, z recalled from the knowledge space)."
+            ],
+            after="compose",
         ),
     )
 }

@@ -1,0 +1,96 @@
+"""The ``long-horizon`` recipe: trained agents run their scene's command over orders after
+training (``legion.reproduce.commands``), the scripted experts beside them, and the tables
+built from those files — rebuilt byte for byte."""
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from legion.errors import LegionError
+from legion.reproduce.build import build, load_entries
+from legion.reproduce.commands import COMMANDS, measure_command, measure_trials, scene_of
+from legion.reproduce.experiments import SCENE_STREAMS, fresh_rate, get_experiment
+from legion.train.config import resolve_config
+from legion.train.lifelong import make_learner
+from runtools import SMOKE_LEGION, SMOKE_STREAM
+
+COFFEE = SCENE_STREAMS[1]
+
+
+def test_a_stream_names_its_scene_and_so_its_command():
+    assert scene_of(SCENE_STREAMS[0]) == "table" and scene_of(COFFEE) == "coffee"
+    assert COMMANDS["coffee"] == ("make the coffee", "given")
+    with pytest.raises(LegionError, match="not the subtasks of one scene"):
+        scene_of("reach,drawer-close")
+    with pytest.raises(LegionError, match="not the subtasks of one scene"):
+        scene_of("table/push,coffee/coffee-push")
+
+
+def test_fresh_rate_leaves_out_the_subtasks_done_before_the_agent_acted():
+    steps = [
+        {"runs": 10, "successes": 10, "at_first_step": 10},  # a closed drawer, never touched
+        {"runs": 10, "successes": 3, "at_first_step": 1},
+    ]
+    assert fresh_rate(steps) == pytest.approx(2 / 9)
+    assert fresh_rate(steps[:1]) != fresh_rate(steps[:1])  # nan: nothing left to do
+
+
+def test_the_experts_make_the_coffee_in_its_strict_order(tmp_path):
+    data = measure_command("expert", "coffee", tmp_path, orders=2)
+    assert data["order"] == "given" and data["commands"] == 2
+    assert [o for o in data["orders"]] == [["coffee-push", "coffee-button", "coffee-pull"]] * 2
+    assert data["command_success_rate"] == 1.0 and data["subtask_success"] == 1.0
+    assert (tmp_path / "01" / "record.json").is_file()
+
+
+def _trained(tmp_path: Path, name: str, overrides: list[str]) -> Path:
+    cfg = resolve_config("smoke", overrides + [f"stream={COFFEE}", "steps_per_task=60"])
+    run = tmp_path / "sweep" / name
+    make_learner(cfg, run).train()
+    return run
+
+
+def test_trained_agents_are_measured_once_and_the_report_rebuilds_byte_for_byte(
+    tmp_path, monkeypatch
+):
+    import legion.reproduce.commands as commands
+
+    monkeypatch.setattr(commands, "ORDERS", 2)
+    trials = [
+        ("legion-0", _trained(tmp_path, "legion-0", SMOKE_LEGION)),
+        ("finetune-0", _trained(tmp_path, "finetune-0", SMOKE_STREAM + ["agent=finetune"])),
+    ]
+    results = tmp_path / "sweep" / "results"
+    results.mkdir()
+    index = []
+    for (name, run), agent in zip(trials, ["legion", "finetune"]):
+        shutil.copyfile(run / "summary.json", results / f"{name}.json")
+        settings = {"agent": agent, "stream": COFFEE, "seed": "0"}
+        index.append({"trial": name, "settings": settings, "summary": f"{name}.json"})
+    (results / "index.json").write_text(json.dumps({"trials": index}))
+    written = measure_trials(trials, results, log=lambda _: None)
+    assert sorted(p.name for p in written) == [
+        "expert-coffee.compose.json",
+        "finetune-0.compose.json",
+        "legion-0.compose.json",
+    ]
+    assert measure_trials(trials, results, log=lambda _: None) == []  # measured once
+    data = json.loads((results / "legion-0.compose.json").read_text())
+    assert data["mode"] == "recall" and data["commands"] == 2
+    assert data["upper_bound"]["command_success_rate"] == 1.0
+    assert (trials[0][1] / "compose" / "01" / "record.json").is_file()
+
+    entries = load_entries(results)
+    assert {e.agent for e in entries} == {"legion", "finetune"}
+    assert all(e.extras["compose"]["command"] == "make the coffee" for e in entries)
+    exp = get_experiment("long-horizon")
+    a = build(exp, "cpu", results, tmp_path / "a", "legion reproduce long-horizon --build-only")
+    b = build(exp, "cpu", results, tmp_path / "b", "legion reproduce long-horizon --build-only")
+    assert Path(a["markdown"]).read_bytes() == Path(b["markdown"]).read_bytes()
+    text = Path(a["markdown"]).read_text()
+    assert "Long-horizon commands with the trained agents" in text
+    assert "scripted experts (upper bound)" in text and "coffee/coffee-pull" in text
+    rows = json.loads(Path(a["headline"]).read_text())["rows"]
+    assert rows[0]["experiment"] == "long-horizon" and "make the coffee" in rows[0]["quantity"]
