@@ -197,3 +197,37 @@ def test_the_command_lists_plans_and_names_unknown_experiments(tmp_path):
     )
     assert "report:" in done.stdout and (docs / "report.html").is_file()
     shutil.rmtree(docs)
+
+
+def test_the_overview_lists_every_experiment_and_the_built_headlines(tmp_path):
+    from legion.reproduce.overview import END, START, overview_rows, update_page
+
+    docs = tmp_path / "docs" / "results"
+    rows = overview_rows(docs)
+    assert [r[0] for r in rows] == [f"`{n}`" for n in EXPERIMENTS]
+    assert all(r[3] == "not run yet" for r in rows)
+    build(
+        get_experiment("main"),
+        "cpu",
+        gathered(tmp_path, heldout_entries()),
+        docs / "main",
+        "legion reproduce main --build-only",
+    )
+    page = tmp_path / "results.md"
+    page.write_text("# Results\n\nThe sections.\n")
+    assert update_page(page, docs) and not update_page(page, docs)  # idempotent
+    text = page.read_text()
+    assert text.startswith("# Results\n\n" + START) and text.endswith(END + "\n\nThe sections.\n")
+    main_rows = [r for r in overview_rows(docs) if r[0] == "`main` (cpu)"]
+    assert [r[1] for r in main_rows] == ["LEGION P(T)", "LEGION forgetting"]
+    assert all(r[4].startswith("not comparable") and r[2] in ("0.84", "0.00") for r in main_rows)
+    assert "| `main` (cpu) | LEGION P(T) | 0.84 |" in text
+
+
+def test_the_committed_results_page_opens_with_the_overview_of_the_committed_headlines():
+    from legion.reproduce.overview import END, START, overview_table
+
+    root = Path(__file__).resolve().parents[1]
+    text = (root / "docs" / "results.md").read_text()
+    block = text.split(START, 1)[1].split(END, 1)[0]
+    assert block == "\n\n" + overview_table(root / "docs" / "results") + "\n"

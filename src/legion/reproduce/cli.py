@@ -24,12 +24,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--scale", choices=["cpu", "paper"], default="cpu")
     p.add_argument("--list", action="store_true", help="list the experiments")
+    p.add_argument(
+        "--overview",
+        action="store_true",
+        help="rewrite the opening table of docs/results.md from docs/results/*/headline.json",
+    )
     p.add_argument("--plan", action="store_true", help="print every trial's cost, run nothing")
     p.add_argument("--dry-run", action="store_true", help="print the trials' commands")
     p.add_argument("--build-only", action="store_true", help="only rebuild the report")
     p.add_argument("--out", help="the sweep folder (default runs/reproduce/NAME-SCALE)")
     p.add_argument("--results", help="the summaries' folder (default results/reproduce/NAME-SCALE)")
     p.add_argument("--docs", help="the report's folder (default docs/results/NAME[-paper])")
+    p.add_argument(
+        "--page", default="docs/results.md", help="the results page whose opening table to update"
+    )
     add_backend_arguments(p)
     p.set_defaults(func=_reproduce)
 
@@ -43,6 +51,12 @@ def _reproduce(args: argparse.Namespace) -> int:
     from legion.sweep.run import run_sweep
     from legion.sweep.trials import trial_argv
 
+    if args.overview:
+        from legion.reproduce.overview import update_page
+
+        changed = update_page(Path(args.page), Path("docs/results"))
+        print(f"{args.page}: {'rewritten' if changed else 'up to date'}")
+        return 0
     if args.list or not args.name:
         for e in EXPERIMENTS.values():
             print(f"{e.name:<11} {e.title}: {e.paper}")
@@ -79,4 +93,9 @@ def _reproduce(args: argparse.Namespace) -> int:
         )
     written = build(exp, args.scale, results, docs, command)
     print(f"report: {written['html']}")
+    if args.docs is None:
+        from legion.reproduce.overview import update_page
+
+        if update_page(Path(args.page), docs.parent):
+            print(f"{args.page}: its opening table now includes {exp.name} ({args.scale})")
     return 0

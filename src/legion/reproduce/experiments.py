@@ -105,6 +105,8 @@ class Experiment:
     reference: str | None = None
     """The method the report's paired comparisons are against."""
     notes: list[str] = field(default_factory=list)
+    claim: str = ""
+    """The paper's figure in a few words, for the overview of ``docs/results.md``."""
     after: str | None = None
     """A measurement of every finished trial after training (``compose``: the scene's
     long-horizon command, :mod:`legion.reproduce.commands`)."""
@@ -668,6 +670,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             _main_tables,
             _main_headline,
             reference="legion",
+            claim="P(T) 0.84, forgetting 0.00",
         ),
         Experiment(
             "orders",
@@ -700,6 +703,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             },
             _orders_tables,
             _orders_headline,
+            claim="P(T) 0.82 / 0.57 / 0.71",
         ),
         Experiment(
             "fewshot",
@@ -734,6 +738,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             },
             _fewshot_tables,
             _fewshot_headline,
+            claim="+11.96 % (1→2), +21.36 % (1→3)",
         ),
         Experiment(
             "loop-twice",
@@ -754,6 +759,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             },
             _loop_tables,
             _loop_headline,
+            claim="components reused, K unchanged",
         ),
         Experiment(
             "ablations",
@@ -778,6 +784,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             _ablation_tables,
             _ablation_headline,
             reference="legion",
+            claim="each ablation less stable (curves)",
         ),
         Experiment(
             "remedies",
@@ -810,6 +817,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             _remedy_tables,
             _remedy_headline,
             reference="legion",
+            claim="forgetting 0.00",
         ),
         Experiment(
             "multitask",
@@ -831,6 +839,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             _multitask_tables,
             _multitask_headline,
             reference="legion",
+            claim="LEGION 0.94",
         ),
         Experiment(
             "long-horizon",
@@ -866,6 +875,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                 "coffee' in its strict order, z recalled from the knowledge space)."
             ],
             after="compose",
+            claim="demonstrated on a robot, no rate",
         ),
     )
 }
