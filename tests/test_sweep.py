@@ -13,7 +13,7 @@ from legion.cli import main
 from legion.errors import LegionError
 from legion.sweep.backends import LocalBackend, RayBackend, SlurmBackend, TrialJob
 from legion.sweep.run import load_index, run_sweep, sweep_status
-from legion.sweep.spec import load_spec, parse_spec
+from legion.sweep.spec import load_spec, parse_only, parse_spec, select
 from legion.sweep.trials import trial_status
 from runtools import assert_same_curves
 
@@ -75,6 +75,36 @@ def test_a_spec_file_and_its_errors(tmp_path):
     assert load_spec(path).name == "s"
     with pytest.raises(LegionError, match="not found"):
         load_spec(tmp_path / "missing.yaml")
+
+
+def test_only_selects_trials_by_their_settings_and_names_what_does_not_exist(tmp_path):
+    spec = spec_of({"agent": ["finetune", "legion"], "seed": [0, 1, 2]})
+    trials = spec.trials(tmp_path)
+    only = parse_only(["agent=legion", "seed=0,2", "seed=1"])
+    assert only == {"agent": {"legion"}, "seed": {"0", "1", "2"}}
+    assert [t.name for t in select(trials, parse_only(["agent=legion", "seed=0,2"]))] == [
+        "agent-legion_seed-0",
+        "agent-legion_seed-2",
+    ]
+    assert select(trials, {}) == trials
+    with pytest.raises(LegionError, match="not a setting of this sweep; settings: "):
+        select(trials, parse_only(["agnt=legion"]))
+    with pytest.raises(LegionError, match="seed=7: no trial has it; seed takes 0, 1, 2"):
+        select(trials, parse_only(["seed=7"]))
+    with pytest.raises(LegionError, match="expected KEY=VALUE"):
+        parse_only(["seed"])
+
+
+def test_a_sweep_run_in_parts_fills_one_folder_and_gathers_every_finished_trial(tmp_path):
+    spec = spec_of({"agent": ["finetune"], "seed": [0, 1]})
+    root = tmp_path / "sweep"
+    first = run_sweep(spec, root, LocalBackend(jobs=1, poll_s=0.2), log=quiet, only={"seed": {"1"}})
+    assert list(first["codes"]) == ["agent-finetune_seed-1"]
+    states = {e["trial"]: e["state"] for e in load_index(root)["trials"]}
+    assert states == {"agent-finetune_seed-0": "pending", "agent-finetune_seed-1": "done"}
+    rest = run_sweep(spec, root, LocalBackend(jobs=1, poll_s=0.2), log=quiet)
+    assert list(rest["codes"]) == ["agent-finetune_seed-0"]  # the finished one is skipped
+    assert [e["state"] for e in load_index(root)["trials"]] == ["done", "done"]
 
 
 @pytest.mark.slow

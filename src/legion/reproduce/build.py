@@ -164,16 +164,22 @@ def measured_costs(roots: list[str]) -> dict[tuple, tuple[float, list[str]]]:
     return {k: (float(np.median([s for s, _ in v])), [f for _, f in v]) for k, v in found.items()}
 
 
-def plan(experiment: Experiment, scale: str, roots: list[str]) -> tuple[list[list[str]], str]:
-    """One row per trial: name, env steps, seconds per step (measured), CPU-hours; and a
-    closing line with the total."""
+def plan(
+    experiment: Experiment,
+    scale: str,
+    roots: list[str],
+    only: dict[str, set[str]] | None = None,
+) -> tuple[list[list[str]], str]:
+    """One row per trial (those matching ``only``, :func:`legion.sweep.spec.select`): name,
+    env steps, seconds per step (measured), CPU-hours; and a closing line with the total."""
+    from legion.sweep.spec import select
     from legion.tasks.streams import parse_stream
     from legion.train.config import resolve_config
 
     spec = experiment.spec(scale)
     costs = measured_costs(roots)
     rows, total, unknown = [], 0.0, 0
-    for trial in spec.trials(Path(".")):
+    for trial in select(spec.trials(Path(".")), only or {}):
         cfg = resolve_config(spec.preset, spec.overrides + trial.overrides())
         stream = parse_stream(cfg.stream, cfg.steps_per_task, cfg.loops or None, cfg.seed)
         steps = stream.total_steps

@@ -49,6 +49,7 @@ def _reproduce(args: argparse.Namespace) -> int:
     from legion.sweep.cli import backend_from_args
     from legion.sweep.live import LiveLog
     from legion.sweep.run import run_sweep
+    from legion.sweep.spec import parse_only, select
     from legion.sweep.trials import trial_argv
 
     if args.overview:
@@ -68,8 +69,9 @@ def _reproduce(args: argparse.Namespace) -> int:
     results = Path(args.results or f"results/reproduce/{tag}")
     docs = Path(args.docs or f"docs/results/{exp.name}" + ("" if args.scale == "cpu" else "-paper"))
     command = f"legion reproduce {exp.name} --scale {args.scale} --build-only"
+    only = parse_only(args.only)
     if args.plan:
-        rows, total = plan(exp, args.scale, ["results"])
+        rows, total = plan(exp, args.scale, ["results"], only)
         width = max(len(r[0]) for r in rows)
         print(f"{'trial':<{width}}  {'env steps':>12}  {'s/step':>12}  CPU-h")
         for r in rows:
@@ -77,12 +79,13 @@ def _reproduce(args: argparse.Namespace) -> int:
         print(total)
         return 0
     if args.dry_run:
-        for trial in spec.trials(root):
+        for trial in select(spec.trials(root), only):
             print(" ".join(["legion", *trial_argv(spec, trial)[3:]]))
         return 0
     if not args.build_only:
         live = LiveLog()
-        outcome = run_sweep(spec, root, backend_from_args(args, root), live.line, table=live.table)
+        backend = backend_from_args(args, root)
+        outcome = run_sweep(spec, root, backend, live.line, table=live.table, only=only)
         measure_after(exp, args.scale, root, live.line)
         copy_results(root / "results", results)
         if not all(c == 0 for c in outcome["codes"].values()):

@@ -31,13 +31,21 @@ def add_backend_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--partition", help="slurm: the partition")
     p.add_argument("--timeout-min", type=int, default=24 * 60, help="slurm: time limit")
     p.add_argument("--cluster", help="slurm: submitit's cluster ('local' runs on this machine)")
+    p.add_argument(
+        "--only",
+        action="append",
+        metavar="KEY=V1,V2",
+        help="run only the trials with one of these values of a setting (repeatable: every "
+        "key must match), e.g. --only agent=legion,finetune --only seed=0; the rest of the "
+        "grid stays for a later call, and every finished trial is gathered",
+    )
 
 
 def _sweep(args: argparse.Namespace) -> int:
     from legion.errors import LegionError
     from legion.sweep.live import LiveLog
     from legion.sweep.run import run_sweep, sweep_status
-    from legion.sweep.spec import load_spec
+    from legion.sweep.spec import load_spec, parse_only, select
     from legion.sweep.trials import trial_argv
 
     if args.spec == "status":
@@ -47,12 +55,14 @@ def _sweep(args: argparse.Namespace) -> int:
         return 0
     spec = load_spec(args.spec)
     root = Path(args.out or f"runs/sweeps/{spec.name}")
+    only = parse_only(args.only)
     if args.dry_run:
-        for trial in spec.trials(root):
+        for trial in select(spec.trials(root), only):
             print(" ".join(["legion", *trial_argv(spec, trial)[3:]]))
         return 0
     live = LiveLog()
-    result = run_sweep(spec, root, backend_from_args(args, root), live.line, table=live.table)
+    backend = backend_from_args(args, root)
+    result = run_sweep(spec, root, backend, live.line, table=live.table, only=only)
     return 0 if all(c == 0 for c in result["codes"].values()) else 1
 
 

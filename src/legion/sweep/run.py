@@ -19,7 +19,7 @@ import yaml
 from legion.atomic import atomic_write_json, atomic_write_text
 from legion.errors import LegionError
 from legion.sweep.backends import Backend
-from legion.sweep.spec import SweepSpec, Trial, parse_spec
+from legion.sweep.spec import SweepSpec, Trial, parse_spec, select
 from legion.sweep.trials import status_table, trial_status
 from legion.train.provenance import cpu_model, git_state, now
 
@@ -55,13 +55,17 @@ def run_sweep(
     log=print,
     every_s: float = 300.0,
     table=None,
+    only: dict[str, set[str]] | None = None,
 ) -> dict[str, Any]:
-    """Run every trial on ``backend``; ``log`` each event, and ``table`` (default ``log``) the
-    status table at the start, every ``every_s`` seconds while trials run, and at the end;
-    then gather."""
+    """Run every trial (or those matching ``only``, :func:`legion.sweep.spec.select`) on
+    ``backend``; ``log`` each event, and ``table`` (default ``log``) the status table at the
+    start, every ``every_s`` seconds while trials run, and at the end; then gather every
+    finished trial of the sweep, selected or not."""
     table = table or log
     trials = prepare(spec, root, backend.name)
-    log(f"sweep {spec.name}: {len(trials)} trials on {backend.name}, folder {root}")
+    chosen = select(trials, only or {})
+    part = f" ({len(chosen)} selected by --only)" if only else ""
+    log(f"sweep {spec.name}: {len(trials)} trials{part} on {backend.name}, folder {root}")
     table(status_table([trial_status(t) for t in trials]))
     t0 = last = time.time()
     running: set[str] = set()
@@ -79,7 +83,7 @@ def run_sweep(
             running.discard(trial.name)
         log(f"{now()} {event:<6} {trial.name} {detail}".rstrip())
 
-    codes = backend.run(spec, trials, on_event)
+    codes = backend.run(spec, chosen, on_event)
     index = gather(spec, root, trials)
     table(status_table([trial_status(t) for t in trials]))
     results = root / "results"

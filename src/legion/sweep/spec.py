@@ -90,6 +90,40 @@ class SweepSpec:
         }
 
 
+def parse_only(items: list[str] | None) -> dict[str, set[str]]:
+    """``--only KEY=V1,V2`` options as ``{key: {values}}`` (repeated keys add values)."""
+    out: dict[str, set[str]] = {}
+    for item in items or []:
+        key, sep, values = item.partition("=")
+        if not sep or not key.strip() or not values.strip():
+            raise LegionError(f"--only {item!r}: expected KEY=VALUE[,VALUE...], e.g. seed=0,1")
+        out.setdefault(key.strip(), set()).update(v.strip() for v in values.split(",") if v.strip())
+    return out
+
+
+def select(trials: list[Trial], only: dict[str, set[str]]) -> list[Trial]:
+    """The trials whose settings match every ``only`` key (one of its values); a key or
+    value that no trial has is an error naming the ones that exist."""
+    if not only:
+        return list(trials)
+    present: dict[str, set[str]] = {}
+    for t in trials:
+        for k, v in t.settings:
+            present.setdefault(k, set()).add(v)
+    for key, values in only.items():
+        if key not in present:
+            raise LegionError(
+                f"--only {key}: not a setting of this sweep; settings: {sorted(present)}"
+            )
+        missing = values - present[key]
+        if missing:
+            raise LegionError(
+                f"--only {key}={','.join(sorted(missing))}: no trial has it; "
+                f"{key} takes {', '.join(sorted(present[key]))}"
+            )
+    return [t for t in trials if all(dict(t.settings).get(k) in v for k, v in only.items())]
+
+
 def _slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9.]+", "-", str(text)).strip("-") or "x"
 
