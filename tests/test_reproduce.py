@@ -181,6 +181,12 @@ def test_the_plan_prices_trials_from_committed_summaries():
     assert all(r[3] != "?" for r in rows)
     legion_row = [r for r in rows if r[0].startswith("agent-legion")][0]
     assert legion_row[1] == f"{3 * 40_000 * 2:,}"  # three tasks x 40k steps x two loops
+    # a variant that adds work is priced at its plain method's cost and said to be a bound
+    rows, total = plan(get_experiment("remedies"), "cpu", [str(COMMITTED)], {"seed": {"0"}})
+    by_name = {r[0]: r for r in rows}
+    assert by_name["variant-legion-clone_seed-0"][3].startswith("≥ ")
+    assert by_name["variant-legion-clone_seed-0"][2] == "≥ " + legion_row[2]
+    assert "a lower bound" in total and len(rows) == 9
 
 
 def test_the_command_lists_plans_and_names_unknown_experiments(tmp_path):

@@ -136,15 +136,25 @@ def copy_results(sweep_results: Path, results: Path) -> None:
 # ---------------------------------------------------------------------- the plan
 
 
+#: The last fields of :func:`_shape` for a run without cloning, heads or diagnostics.
+PLAIN = (False, 0, False)
+
+
 def _shape(cfg: dict[str, Any]) -> tuple:
-    """What the seconds per env step depend on most: method, mode, networks, evaluation."""
+    """What the seconds per env step depend on most: method, mode, networks, evaluation, and
+    the LEGION switches that add work to every update (cloning, heads) or to the run
+    (diagnostics), so that a variant is priced only from runs of the same variant."""
     sac = cfg.get("sac", {})
+    legion = cfg.get("legion", {}) if cfg.get("agent") == "legion" else {}
     return (
         cfg.get("agent"),
         cfg.get("mode", "lifelong"),
         sac.get("hidden"),
         sac.get("layers"),
         cfg.get("eval_protocol", "training"),
+        bool(legion.get("clone_weight", 0.0) or legion.get("clone_critic_weight", 0.0)),
+        int(legion.get("heads", 0)),
+        bool(cfg.get("diagnostics", False)),
     )
 
 
@@ -178,22 +188,39 @@ def plan(
 
     spec = experiment.spec(scale)
     costs = measured_costs(roots)
-    rows, total, unknown = [], 0.0, 0
+    rows, total, unknown, bounds = [], 0.0, 0, 0
     for trial in select(spec.trials(Path(".")), only or {}):
         cfg = resolve_config(spec.preset, spec.overrides + trial.overrides())
         stream = parse_stream(cfg.stream, cfg.steps_per_task, cfg.loops or None, cfg.seed)
         steps = stream.total_steps
         if cfg.mode == "multitask":
             steps = cfg.steps_per_task * len(stream.unique_tasks)
-        cost = costs.get(_shape(cfg.to_dict()))
+        shape = _shape(cfg.to_dict())
+        cost, at_least = costs.get(shape), ""
+        if cost is None and shape[5:] != PLAIN:
+            # a variant with extra work never timed: its plain method's cost, a lower bound
+            cost, at_least = costs.get(shape[:5] + PLAIN), "≥ "
         if cost is None:
             unknown += 1
             rows.append([trial.name, f"{steps:,}", "not measured", "?"])
             continue
         hours = steps * cost[0] * spec.threads / 3600
         total += hours
-        rows.append([trial.name, f"{steps:,}", f"{cost[0] * 1000:.1f} ms", f"{hours:.2f}"])
+        bounds += bool(at_least)
+        rows.append(
+            [
+                trial.name,
+                f"{steps:,}",
+                f"{at_least}{cost[0] * 1000:.1f} ms",
+                f"{at_least}{hours:.2f}",
+            ]
+        )
     line = f"{len(rows)} trials, {total:.1f} CPU-hours measured"
+    if bounds:
+        line += (
+            f" ({bounds} trial(s) priced at their plain method's cost, a lower bound: their "
+            "variant adds work no committed summary has timed)"
+        )
     if unknown:
         line += f" + {unknown} trial(s) whose method and size no committed summary has timed"
     return rows, line

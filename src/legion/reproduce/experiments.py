@@ -658,7 +658,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             {
                 "cpu": {
                     "preset": CPU_PRESET,
-                    "grid": {"agent": LIFELONG, "seed": [0, 1, 2]},
+                    "grid": {"agent": LIFELONG, "seed": [0, 1, 2, 3, 4]},
                     "overrides": [f"stream={CPU_STREAM}", *CPU_COMMON],
                 },
                 "paper": {
