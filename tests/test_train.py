@@ -189,6 +189,29 @@ def test_training_time_excludes_evaluation_and_survives_a_mid_task_resume(tmp_pa
     assert summary["train_seconds"] > state["train_seconds"]
     total = summary["train_seconds"] + summary["eval_seconds"]
     assert total <= state["train_seconds"] + state["eval_seconds"] + after
+    assert 0 < state["cpu_seconds"] < summary["cpu_seconds"]  # carried over the resume
+
+
+def test_the_run_clock_counts_cpu_time_not_waiting():
+    from legion.train.clock import RunClock
+
+    clock = RunClock()
+    clock.start()
+    t0 = time.process_time()
+    while time.process_time() - t0 < 0.2:  # busy: CPU time
+        pass
+    time.sleep(0.3)  # waiting: wall time only
+    clock.stop()
+    assert 0.2 <= clock.cpu_seconds < 0.35
+    assert clock.train_seconds >= 0.5
+    clock.start()
+    assert clock.process_seconds() >= clock.cpu_seconds  # the stretch under way counts
+    clock.stop()
+    resumed = RunClock()
+    resumed.cpu_seconds = None  # a checkpoint from before the count
+    resumed.start()
+    resumed.stop()
+    assert resumed.cpu_seconds is None
 
 
 def test_unknown_preset_and_key():

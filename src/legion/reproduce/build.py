@@ -159,19 +159,27 @@ def _shape(cfg: dict[str, Any]) -> tuple:
 
 
 def measured_costs(roots: list[str]) -> dict[tuple, tuple[float, list[str]]]:
-    """Median (training + evaluation) seconds per env step of committed run summaries, by
-    :func:`_shape`, and the files behind each."""
-    found: dict[tuple, list[tuple[float, str]]] = {}
+    """Median seconds per env step of committed run summaries, by :func:`_shape`, and the
+    files behind each. A summary's process CPU time (``cpu_seconds``) is the measure where it
+    has one, since it does not grow when the run shares the machine; where no summary of a
+    shape has it, its wall time (training + evaluation)."""
+    found: dict[tuple, list[tuple[bool, float, str]]] = {}
     for root in roots:
         for f in sorted(glob.glob(str(Path(root) / "**" / "*.json"), recursive=True)):
             try:
                 d = json.loads(Path(f).read_text())
                 cfg = d["config"]["config"]
-                s = (d["train_seconds"] + d["eval_seconds"]) / d["global_step"]
+                cpu = d.get("cpu_seconds")
+                seconds = cpu if cpu else d["train_seconds"] + d["eval_seconds"]
+                s = seconds / d["global_step"]
             except (KeyError, TypeError, ValueError, ZeroDivisionError, json.JSONDecodeError):
                 continue
-            found.setdefault(_shape(cfg), []).append((float(s), f))
-    return {k: (float(np.median([s for s, _ in v])), [f for _, f in v]) for k, v in found.items()}
+            found.setdefault(_shape(cfg), []).append((bool(cpu), float(s), f))
+    out = {}
+    for shape, rows in found.items():
+        best = [r for r in rows if r[0]] or rows
+        out[shape] = (float(np.median([s for _, s, _ in best])), [f for _, _, f in best])
+    return out
 
 
 def plan(

@@ -1,7 +1,9 @@
 """The run's clock and its training statistics.
 
 :class:`RunClock` splits a run's wall time into training (``train_seconds``: the visits less
-their evaluations) and evaluation (``eval_seconds``); :class:`TrainStats` keeps the update
+their evaluations) and evaluation (``eval_seconds``), and counts the process's CPU time over
+the same stretches (``cpu_seconds``, evaluations included: what a run costs whatever else
+shares the machine, where wall time grows with the load); :class:`TrainStats` keeps the update
 statistics between two log rows, on the device, and checks them when it averages them.
 """
 
@@ -28,10 +30,20 @@ class RunClock:
     def __init__(self) -> None:
         self.train_seconds = 0.0
         self.eval_seconds = 0.0
+        self.cpu_seconds: float | None = 0.0
+        """None for a run resumed from a checkpoint that did not count it."""
         self._started: tuple[float, float] | None = None
+        self._cpu0 = 0.0
 
     def start(self) -> None:
         self._started = (time.perf_counter(), self.eval_seconds)
+        self._cpu0 = time.process_time()
+
+    def process_seconds(self) -> float | None:
+        """CPU seconds of the process (all its threads) while the clock ran, so far."""
+        if self.cpu_seconds is None or self._started is None:
+            return self.cpu_seconds
+        return self.cpu_seconds + (time.process_time() - self._cpu0)
 
     def training_seconds(self) -> float:
         """Training time so far, the stretch under way included."""
@@ -42,6 +54,7 @@ class RunClock:
 
     def stop(self) -> None:
         self.train_seconds = self.training_seconds()
+        self.cpu_seconds = self.process_seconds()
         self._started = None
 
 

@@ -472,6 +472,7 @@ class Learner:
             "updates": self.n_updates,
             "train_seconds": self.train_seconds,
             "eval_seconds": self.eval_seconds,
+            "cpu_seconds": self.clock.process_seconds(),
             "tasks": list(self.tasks),
             "stream": self.stream.to_dict(),
             "matrices": [m.tolist() for m in self.success_matrices()],
@@ -515,6 +516,7 @@ class Learner:
             "stat_steps": stat_steps,
             "train_seconds": self.clock.training_seconds(),
             "eval_seconds": self.eval_seconds,
+            "cpu_seconds": self.clock.process_seconds(),
             "run": self.run.state(),
             "stretches": self.provenance()["stretches"],
         }
@@ -558,6 +560,7 @@ class Learner:
             self.diagnostics.load_state_dict(tensors["diagnostics"], self.pos.global_step)
         self.clock.train_seconds = state["train_seconds"]
         self.clock.eval_seconds = state["eval_seconds"]
+        self.clock.cpu_seconds = state.get("cpu_seconds")  # None: counted before it existed
         # runs checkpointed before stretches were recorded start their record here
         self.stretches = [dict(x) for x in state.get("stretches", [])]
         self.run.resume(state["run"], self.pos.global_step)
