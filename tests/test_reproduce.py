@@ -125,8 +125,9 @@ def test_orders_are_named_from_the_stream():
         assert order_of(e, CPU_TASKS) == name
     e = Entry({}, {**s, "stream": {**s["stream"], "name": "reverse"}})
     assert order_of(e, CPU_TASKS) == "reverse"
+    base = {**s, "stream": {**s["stream"], "tasks": list(CPU_TASKS), "name": "custom"}}
     rows = get_experiment("orders").headline(
-        [Entry({"agent": "legion", "seed": str(i)}, s) for i in range(3)], "cpu"
+        [Entry({"agent": "legion", "seed": str(i)}, base) for i in range(3)], "cpu"
     )
     assert [(r.quantity, r.paper) for r in rows] == [("LEGION P(T), easy-to-hard", "0.82")]
 
@@ -180,7 +181,7 @@ def test_the_plan_prices_trials_from_committed_summaries():
     assert len(rows) == 6 and "CPU-hours measured" in total
     assert all(r[3] != "?" for r in rows)
     legion_row = [r for r in rows if r[0].startswith("agent-legion")][0]
-    assert legion_row[1] == f"{3 * 40_000 * 2:,}"  # three tasks x 40k steps x two loops
+    assert legion_row[1] == f"{len(CPU_TASKS) * 50_000 * 2:,}"  # the cpu stream twice
     # a variant that adds work is priced at its plain method's cost and said to be a bound
     rows, total = plan(get_experiment("remedies"), "cpu", [str(COMMITTED)], {"seed": {"0"}})
     by_name = {r[0]: r for r in rows}

@@ -38,12 +38,12 @@ from legion.metrics.aggregate import aggregate_seeds
 from legion.metrics.statistics import paired_difference
 from legion.report.tables import Table, fmt_ci
 from legion.sweep.spec import SweepSpec
-from legion.train.config import TABLE_STREAM
+from legion.train.config import CPU_STREAM, TABLE_STREAM
 
 SCALES = ("cpu", "paper")
-#: The preset and tasks of the ``cpu`` scale (one place to move it to another CPU stream).
-CPU_PRESET = "quick"
-CPU_TASKS = ("reach", "drawer-close", "handle-press")
+#: The preset and tasks of the ``cpu`` scale (the ``cpu`` preset's stream).
+CPU_PRESET = "cpu"
+CPU_TASKS = CPU_STREAM
 #: Bootstrap replications of the tables' intervals (seeded: rebuilt tables are identical).
 REPS = 2_000
 
@@ -636,8 +636,8 @@ def _long_horizon_headline(entries: list[Entry], scale: str) -> list[HeadlineRow
 
 # ---------------------------------------------------------------------- the registry
 
-CPU_STREAM = ",".join(CPU_TASKS)
-CPU_COMMON = ["layout_mode=random", "eval_protocol=heldout", "tensorboard=false"]
+STREAM = ",".join(CPU_TASKS)
+CPU_COMMON = ["tensorboard=false"]
 PAPER_COMMON = ["tensorboard=false"]
 LIFELONG = ["finetune", "perfect-memory", "packnet", "ewc", "l2", "agem", "legion"]
 #: The long-horizon recipe's streams: the subtasks of each scene's command.
@@ -659,7 +659,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                 "cpu": {
                     "preset": CPU_PRESET,
                     "grid": {"agent": LIFELONG, "seed": [0, 1, 2, 3, 4]},
-                    "overrides": [f"stream={CPU_STREAM}", *CPU_COMMON],
+                    "overrides": [f"stream={STREAM}", *CPU_COMMON],
                 },
                 "paper": {
                     "preset": "paper",
@@ -683,7 +683,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                     "grid": {
                         "agent": ["legion", "finetune"],
                         "stream": [
-                            CPU_STREAM,
+                            STREAM,
                             ",".join(CPU_TASKS[::-1]),
                             ",".join((CPU_TASKS[1], CPU_TASKS[0], *CPU_TASKS[2:])),
                         ],
@@ -749,7 +749,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                 "cpu": {
                     "preset": CPU_PRESET,
                     "grid": {"agent": ["legion", "finetune"], "seed": [0, 1, 2]},
-                    "overrides": [f"stream={CPU_STREAM}", "loops=2", *CPU_COMMON],
+                    "overrides": [f"stream={STREAM}", "loops=2", *CPU_COMMON],
                 },
                 "paper": {
                     "preset": "paper",
@@ -772,7 +772,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                     "preset": CPU_PRESET,
                     "grid": {"seed": [0, 1, 2]},
                     "variants": ABLATIONS,
-                    "overrides": ["agent=legion", f"stream={CPU_STREAM}", *CPU_COMMON],
+                    "overrides": ["agent=legion", f"stream={STREAM}", *CPU_COMMON],
                 },
                 "paper": {
                     "preset": "paper",
@@ -797,7 +797,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                     "grid": {"seed": [0, 1, 2]},
                     "variants": REMEDIES,
                     "overrides": [
-                        f"stream={CPU_STREAM}",
+                        f"stream={STREAM}",
                         "diagnostics=true",
                         "legion.probe_every_task=true",
                         *CPU_COMMON,
@@ -828,7 +828,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                 "cpu": {
                     "preset": CPU_PRESET,
                     "grid": {"agent": ["legion", "mtsac", "film", "care"], "seed": [0, 1, 2, 3, 4]},
-                    "overrides": ["mode=multitask", f"stream={CPU_STREAM}", *CPU_COMMON],
+                    "overrides": ["mode=multitask", f"stream={STREAM}", *CPU_COMMON],
                 },
                 "paper": {
                     "preset": "paper",
@@ -855,7 +855,12 @@ EXPERIMENTS: dict[str, Experiment] = {
                         "stream": SCENE_STREAMS,
                         "seed": [0, 1, 2],
                     },
-                    "overrides": ["steps_per_task=15000", *CPU_COMMON],
+                    "overrides": [
+                        "steps_per_task=15000",
+                        "layout_mode=random",
+                        "eval_protocol=heldout",
+                        *CPU_COMMON,
+                    ],
                 },
                 "paper": {
                     "preset": "paper",

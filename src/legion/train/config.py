@@ -123,6 +123,11 @@ TABLE_STREAM = (
     "table/window-close",
 )
 
+#: The ``cpu`` preset's stream: Meta-World tasks that plain SAC of the CPU size learns alone
+#: on random layouts, held-out evaluation, within 50k env steps (docs/training.md, "The CPU
+#: stream", from ``results/stream-screen*/``).
+CPU_STREAM = ("reach", "drawer-close", "door-close", "coffee-button")
+
 PAPER_SAC = SACConfig(hidden=300, layers=4, style="paper", batch_size=512)
 
 #: Network sizes and LEGION schedules of the presets that run on a 2-core CPU (`quick`,
@@ -163,6 +168,17 @@ PRESETS: dict[str, dict[str, Any]] = {
         "checkpoint_every": 20_000,
         **CPU_SIZES,
     },
+    "cpu": {
+        "stream": ",".join(CPU_STREAM),
+        "steps_per_task": 50_000,
+        "layout_mode": "random",
+        "eval_protocol": "heldout",
+        "eval_layouts": 20,
+        "warmup_steps": 1500,
+        "eval_every": 5_000,
+        "checkpoint_every": 10_000,
+        **CPU_SIZES,
+    },
     "table-stream": {
         "stream": ",".join(TABLE_STREAM),
         "steps_per_task": 200_000,
@@ -199,6 +215,8 @@ PRESETS: dict[str, dict[str, Any]] = {
 PRESET_HELP = {
     "paper": "the paper: 10 tasks x 1M steps, the authors' networks and settings (GPU-sized)",
     "quick": "three tasks that SAC learns on a 2-core CPU; shows learning and forgetting",
+    "cpu": "the CPU stream: four tasks on random layouts, held-out evaluation, 50k steps each "
+    "(about an hour a run on one core); every cpu-scale `legion reproduce` experiment",
     "table-stream": "the 7 subtasks of 'clean the table', each in the table scene, x 200k steps, "
     "quick's networks (overnight on a 2-core CPU); then `legion compose 'clean the table'`",
     "smoke": "two tasks, a few thousand steps, tiny networks: for tests",
