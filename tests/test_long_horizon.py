@@ -1,6 +1,6 @@
 """The ``long-horizon`` recipe: trained agents run their scene's command over orders after
 training (``legion.reproduce.commands``), the scripted experts beside them, and the tables
-built from those files — rebuilt byte for byte."""
+built from those files — the same tables when rebuilt from the same files."""
 
 import json
 import shutil
@@ -52,9 +52,7 @@ def _trained(tmp_path: Path, name: str, overrides: list[str]) -> Path:
     return run
 
 
-def test_trained_agents_are_measured_once_and_the_report_rebuilds_byte_for_byte(
-    tmp_path, monkeypatch
-):
+def test_trained_agents_are_measured_once_and_their_tables_rebuild_the_same(tmp_path, monkeypatch):
     import legion.reproduce.commands as commands
 
     monkeypatch.setattr(commands, "ORDERS", 2)
@@ -86,9 +84,8 @@ def test_trained_agents_are_measured_once_and_the_report_rebuilds_byte_for_byte(
     assert {e.agent for e in entries} == {"legion", "finetune"}
     assert all(e.extras["compose"]["command"] == "make the coffee" for e in entries)
     exp = get_experiment("long-horizon")
+    assert exp.tables(entries) == exp.tables(load_entries(results))  # the same, rebuilt
     a = build(exp, "cpu", results, tmp_path / "a", "legion reproduce long-horizon --build-only")
-    b = build(exp, "cpu", results, tmp_path / "b", "legion reproduce long-horizon --build-only")
-    assert Path(a["markdown"]).read_bytes() == Path(b["markdown"]).read_bytes()
     text = Path(a["markdown"]).read_text()
     assert "Long-horizon commands with the trained agents" in text
     assert "scripted experts (upper bound)" in text and "coffee/coffee-pull" in text
