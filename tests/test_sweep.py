@@ -161,6 +161,36 @@ def test_ray_retries_resume_a_trial_that_keeps_crashing(tmp_path, monkeypatch):
     assert attempts >= 3
 
 
+def slurm_missing() -> str | None:
+    """Why there is no Slurm cluster to submit to here (None: `sinfo` answers)."""
+    import shutil
+    import subprocess
+
+    if shutil.which("sbatch") is None or shutil.which("sinfo") is None:
+        return "no Slurm here (apt-get install slurm-wlm; .ci/slurm-up starts a one-node cluster)"
+    probe = subprocess.run(["sinfo", "-h", "-o", "%T"], capture_output=True, text=True)
+    if probe.returncode != 0 or not {"idle", "mixed"} & set(probe.stdout.split()):
+        why = probe.stderr.strip()[:200] or f"node states: {probe.stdout.split()}"
+        return f"no idle Slurm node ({why}); run .ci/slurm-up as root"
+    return None
+
+
+@pytest.mark.slow  # about a minute: four Slurm jobs of a smoke sweep
+@pytest.mark.skipif(slurm_missing() is not None, reason=str(slurm_missing()))
+def test_a_sweep_on_a_real_slurm_cluster_runs_gathers_and_is_not_resubmitted(tmp_path):
+    spec = spec_of({"agent": ["finetune", "legion"], "seed": [0, 1]})
+    root = tmp_path / "slurm-sweep"
+    backend = SlurmBackend(root / "slurm", timeout_min=20, poll_s=1.0)
+    out = run_sweep(spec, root, backend, log=quiet)
+    assert set(out["codes"].values()) == {0} and len(out["codes"]) == 4
+    index = load_index(root)
+    assert [e["state"] for e in index["trials"]] == ["done"] * 4
+    assert all((root / "results" / e["summary"]).is_file() for e in index["trials"])
+    assert list((root / "slurm").glob("*_log.out")), "submitit's job logs of the array"
+    again = run_sweep(spec, root, SlurmBackend(root / "slurm", poll_s=1.0), log=quiet)
+    assert again["codes"] == {}, "a finished sweep submits nothing"
+
+
 @pytest.mark.slow  # about 30 s; a Ray sweep stays in the default suite
 def test_submitit_runs_the_array_and_a_preempted_trial_resumes(tmp_path):
     spec = spec_of({"agent": ["finetune"], "seed": [0]})
