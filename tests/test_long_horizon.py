@@ -16,11 +16,11 @@ from legion.train.config import resolve_config
 from legion.train.lifelong import make_learner
 from runtools import SMOKE_LEGION, SMOKE_STREAM
 
-COFFEE = SCENE_STREAMS[1]
+COFFEE = SCENE_STREAMS["coffee"]
 
 
 def test_a_stream_names_its_scene_and_so_its_command():
-    assert scene_of(SCENE_STREAMS[0]) == "table" and scene_of(COFFEE) == "coffee"
+    assert scene_of(SCENE_STREAMS["table"]) == "table" and scene_of(COFFEE) == "coffee"
     assert COMMANDS["coffee"] == ("make the coffee", "given")
     with pytest.raises(LegionError, match="not the subtasks of one scene"):
         scene_of("reach,drawer-close")

@@ -77,6 +77,18 @@ def test_a_spec_file_and_its_errors(tmp_path):
         load_spec(tmp_path / "missing.yaml")
 
 
+def test_named_grid_values_name_the_trials_and_pass_the_values(tmp_path):
+    long = "reach,drawer-close,door-close"
+    spec = spec_of({"stream": {"three": long, "one": "reach"}, "seed": [0]})
+    trials = spec.trials(tmp_path)
+    assert [t.name for t in trials] == ["stream-three_seed-0", "stream-one_seed-0"]
+    assert trials[0].overrides() == [f"stream={long}", "seed=0"]
+    assert select(trials, parse_only(["stream=three"])) == trials[:1]
+    assert select(trials, {"stream": {long}}) == trials[:1]  # by value too
+    again = parse_spec(yaml.safe_load(yaml.safe_dump(spec.to_dict(), sort_keys=False)))
+    assert again.to_dict() == spec.to_dict() and again.trials(tmp_path) == trials
+
+
 def test_only_selects_trials_by_their_settings_and_names_what_does_not_exist(tmp_path):
     spec = spec_of({"agent": ["finetune", "legion"], "seed": [0, 1, 2]})
     trials = spec.trials(tmp_path)

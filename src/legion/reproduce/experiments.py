@@ -118,7 +118,7 @@ class Experiment:
         return SweepSpec(
             name=f"{self.name}-{scale}",
             preset=g["preset"],
-            grid={k: list(v) for k, v in g["grid"].items()},
+            grid={k: dict(v) if isinstance(v, dict) else list(v) for k, v in g["grid"].items()},
             overrides=list(g.get("overrides", [])),
             threads=1,
             variants={k: list(v) for k, v in g.get("variants", {}).items()},
@@ -641,10 +641,10 @@ CPU_COMMON = ["tensorboard=false"]
 PAPER_COMMON = ["tensorboard=false"]
 LIFELONG = ["finetune", "perfect-memory", "packnet", "ewc", "l2", "agem", "legion"]
 #: The long-horizon recipe's streams: the subtasks of each scene's command.
-SCENE_STREAMS = [
-    ",".join(TABLE_STREAM),
-    "coffee/coffee-push,coffee/coffee-button,coffee/coffee-pull",
-]
+SCENE_STREAMS = {
+    "table": ",".join(TABLE_STREAM),
+    "coffee": "coffee/coffee-push,coffee/coffee-button,coffee/coffee-pull",
+}
 
 
 EXPERIMENTS: dict[str, Experiment] = {
@@ -682,11 +682,11 @@ EXPERIMENTS: dict[str, Experiment] = {
                     "preset": CPU_PRESET,
                     "grid": {
                         "agent": ["legion", "finetune"],
-                        "stream": [
-                            STREAM,
-                            ",".join(CPU_TASKS[::-1]),
-                            ",".join((CPU_TASKS[1], CPU_TASKS[0], *CPU_TASKS[2:])),
-                        ],
+                        "stream": {
+                            "easy-to-hard": STREAM,
+                            "reverse": ",".join(CPU_TASKS[::-1]),
+                            "random": ",".join((CPU_TASKS[1], CPU_TASKS[0], *CPU_TASKS[2:])),
+                        },
                         "seed": [0, 1, 2],
                     },
                     "overrides": CPU_COMMON,

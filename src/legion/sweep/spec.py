@@ -17,7 +17,13 @@ trial, read from YAML.
 A grid key is any key ``legion train`` takes (``agent``, ``seed``, ``stream``, ``recipe``,
 ``legion.detach_z``, ...). Each trial is an ordinary run folder named from its cell,
 ``agent-legion_seed-0``, under the sweep folder's ``trials/``; a variant adds
-``variant-NAME`` (first) to the name and its overrides to the trial's.
+``variant-NAME`` (first) to the name and its overrides to the trial's. A key's values may
+also be named, a mapping instead of a list, when a value is too long for a folder name::
+
+    grid:
+      stream: {table: "table/push,table/faucet-open,...", coffee: "coffee/coffee-push,..."}
+
+names its trials ``stream-table_...``; ``--only stream=table`` selects by the name.
 """
 
 from __future__ import annotations
@@ -46,6 +52,8 @@ class Trial:
     out: Path
     extra: tuple[str, ...] = ()
     """The overrides of the trial's variant (its ``variant`` setting names it)."""
+    labels: tuple[tuple[str, str], ...] = ()
+    """The names of its named grid values (``key -> name``)."""
 
     def overrides(self) -> list[str]:
         keys = [f"{k}={v}" for k, v in self.settings if k != "variant"]
@@ -56,11 +64,19 @@ class Trial:
 class SweepSpec:
     name: str
     preset: str
-    grid: dict[str, list[Any]]
+    grid: dict[str, list[Any] | dict[str, Any]]
+    """Each key's values: a list, or a mapping of names to values (named values)."""
     overrides: list[str] = field(default_factory=list)
     threads: int = 1
     gpus: float = 0.0
     variants: dict[str, list[str]] = field(default_factory=dict)
+
+    def axis(self, key: str) -> list[tuple[str | None, Any]]:
+        """The (name or None, value) pairs of one grid key (a list, or named values)."""
+        values = self.grid[key]
+        if isinstance(values, dict):
+            return [(str(n), v) for n, v in values.items()]
+        return [(None, v) for v in values]
 
     def trials(self, root: Path) -> list[Trial]:
         """Every cell, in grid order (the variant varies slowest, the last key fastest)."""
@@ -68,12 +84,16 @@ class SweepSpec:
         variants = list(self.variants.items()) or [(None, [])]
         out = []
         for variant, extra in variants:
-            for values in itertools.product(*(self.grid[k] for k in keys)):
-                settings = tuple((k, override_text(v)) for k, v in zip(keys, values))
+            for cell in itertools.product(*(self.axis(k) for k in keys)):
+                settings = tuple((k, override_text(v)) for k, (_, v) in zip(keys, cell))
+                labels = tuple((k, n) for k, (n, _) in zip(keys, cell) if n is not None)
+                shown = [(k, dict(labels).get(k, v)) for k, v in settings]
                 if variant is not None:
                     settings = (("variant", str(variant)), *settings)
-                name = "_".join(f"{_slug(k)}-{_slug(v)}" for k, v in settings) or "trial"
-                out.append(Trial(name, settings, Path(root) / "trials" / name, tuple(extra)))
+                    shown = [("variant", str(variant)), *shown]
+                name = "_".join(f"{_slug(k)}-{_slug(v)}" for k, v in shown) or "trial"
+                trial = Trial(name, settings, Path(root) / "trials" / name, tuple(extra), labels)
+                out.append(trial)
         names = [t.name for t in out]
         if len(set(names)) != len(names):
             raise LegionError("two cells of the grid have the same name; make the values distinct")
@@ -108,7 +128,7 @@ def select(trials: list[Trial], only: dict[str, set[str]]) -> list[Trial]:
         return list(trials)
     present: dict[str, set[str]] = {}
     for t in trials:
-        for k, v in t.settings:
+        for k, v in (*t.settings, *t.labels):
             present.setdefault(k, set()).add(v)
     for key, values in only.items():
         if key not in present:
@@ -121,7 +141,11 @@ def select(trials: list[Trial], only: dict[str, set[str]]) -> list[Trial]:
                 f"--only {key}={','.join(sorted(missing))}: no trial has it; "
                 f"{key} takes {', '.join(sorted(present[key]))}"
             )
-    return [t for t in trials if all(dict(t.settings).get(k) in v for k, v in only.items())]
+
+    def matches(t: Trial, key: str, values: set[str]) -> bool:
+        return dict(t.settings).get(key) in values or dict(t.labels).get(key) in values
+
+    return [t for t in trials if all(matches(t, k, v) for k, v in only.items())]
 
 
 def _slug(text: str) -> str:
@@ -151,8 +175,12 @@ def parse_spec(data: Any, source: str = "spec") -> SweepSpec:
         raise bad(f"unknown keys {sorted(unknown)}; valid: {sorted(KEYS)}")
     grid = data.get("grid") or {}
     if not isinstance(grid, dict):
-        raise bad("grid must map each key to a list of values")
-    grid = {str(k): v if isinstance(v, list) else [v] for k, v in grid.items()}
+        raise bad("grid must map each key to a list of values (or to named values)")
+    grid = {
+        str(k): {str(n): x for n, x in v.items()} if isinstance(v, dict) else v
+        for k, v in grid.items()
+    }
+    grid = {k: v if isinstance(v, (list, dict)) else [v] for k, v in grid.items()}
     for k, v in grid.items():
         if not v:
             raise bad(f"grid key {k!r} has no values")
