@@ -216,7 +216,7 @@ PRESET_HELP = {
     "paper": "the paper: 10 tasks x 1M steps, the authors' networks and settings (GPU-sized)",
     "quick": "three tasks that SAC learns on a 2-core CPU; shows learning and forgetting",
     "cpu": "the CPU stream: four tasks on random layouts, held-out evaluation, 50k steps each "
-    "(about an hour a run on one core); every cpu-scale `legion reproduce` experiment",
+    "(200k env steps); every cpu-scale `legion reproduce` experiment",
     "table-stream": "the 7 subtasks of 'clean the table', each in the table scene, x 200k steps, "
     "quick's networks (overnight on a 2-core CPU); then `legion compose 'clean the table'`",
     "smoke": "two tasks, a few thousand steps, tiny networks: for tests",
