@@ -45,14 +45,19 @@ def read_index(results: Path) -> list[tuple[dict[str, Any], Path]]:
     ]
 
 
+#: The measurements after training a recipe can make (:attr:`Experiment.after`).
+AFTER_KINDS = ("compose",)
+
+
 def load_entries(results: Path) -> list[Entry]:
     """The finished trials of a gathered sweep with their run summaries, and what was
     measured after training (``TRIAL.KIND.json`` beside ``TRIAL.json``) as their extras."""
     entries = []
     for settings, f in read_index(results):
         extras = {
-            g.name[len(f.stem) + 1 : -len(".json")]: json.loads(g.read_text())
-            for g in sorted(f.parent.glob(f"{f.stem}.*.json"))
+            kind: json.loads(g.read_text())
+            for kind in AFTER_KINDS
+            if (g := f.parent / f"{f.stem}.{kind}.json").is_file()
         }
         entries.append(Entry(settings, json.loads(f.read_text()), extras))
     return entries
@@ -63,7 +68,7 @@ def measure_after(experiment: Experiment, scale: str, root: Path, log=print) -> 
     finished trial of its sweep in ``root`` that has none yet, into ``root/results``."""
     if experiment.after is None:
         return []
-    if experiment.after != "compose":
+    if experiment.after not in AFTER_KINDS:
         raise LegionError(f"{experiment.name}: unknown measurement {experiment.after!r}")
     from legion.reproduce.commands import measure_trials
     from legion.sweep.trials import finished
