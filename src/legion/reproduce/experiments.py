@@ -639,6 +639,11 @@ def _long_horizon_headline(entries: list[Entry], scale: str) -> list[HeadlineRow
 STREAM = ",".join(CPU_TASKS)
 CPU_COMMON = ["tensorboard=false"]
 PAPER_COMMON = ["tensorboard=false"]
+#: What every run of ``main`` and ``remedies`` measures besides training: the diagnostics of
+#: forgetting (value error, action drift, gradient cosines) and LEGION's probe at every task
+#: end. Both restore every random stream they draw from, so they leave training unchanged
+#: (tests/test_diagnostics.py) and ``remedies`` can take its references from ``main``.
+OBSERVE = ["diagnostics=true", "legion.probe_every_task=true"]
 LIFELONG = ["finetune", "perfect-memory", "packnet", "ewc", "l2", "agem", "legion"]
 #: The long-horizon recipe's streams: the subtasks of each scene's command.
 SCENE_STREAMS = {
@@ -659,12 +664,12 @@ EXPERIMENTS: dict[str, Experiment] = {
                 "cpu": {
                     "preset": CPU_PRESET,
                     "grid": {"agent": LIFELONG, "seed": [0, 1, 2, 3, 4]},
-                    "overrides": [f"stream={STREAM}", *CPU_COMMON],
+                    "overrides": [f"stream={STREAM}", *OBSERVE, *CPU_COMMON],
                 },
                 "paper": {
                     "preset": "paper",
                     "grid": {"agent": LIFELONG, "seed": [0, 1, 2, 3, 4]},
-                    "overrides": PAPER_COMMON,
+                    "overrides": [*OBSERVE, *PAPER_COMMON],
                 },
             },
             _main_tables,
@@ -796,22 +801,13 @@ EXPERIMENTS: dict[str, Experiment] = {
                     "preset": CPU_PRESET,
                     "grid": {"seed": [0, 1, 2]},
                     "variants": REMEDIES,
-                    "overrides": [
-                        f"stream={STREAM}",
-                        "diagnostics=true",
-                        "legion.probe_every_task=true",
-                        *CPU_COMMON,
-                    ],
+                    "overrides": [f"stream={STREAM}", *OBSERVE, *CPU_COMMON],
                 },
                 "paper": {
                     "preset": "paper",
                     "grid": {"seed": [0, 1, 2, 3, 4]},
                     "variants": REMEDIES,
-                    "overrides": [
-                        "diagnostics=true",
-                        "legion.probe_every_task=true",
-                        *PAPER_COMMON,
-                    ],
+                    "overrides": [*OBSERVE, *PAPER_COMMON],
                 },
             },
             _remedy_tables,
