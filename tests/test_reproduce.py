@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from legion.errors import LegionError
-from legion.reproduce.build import build, load_entries, measured_costs, plan
+from legion.reproduce.build import build, collect, load_entries, measured_costs, plan
 from legion.reproduce.experiments import (
     ABLATIONS,
     CPU_TASKS,
@@ -24,7 +24,8 @@ from legion.reproduce.experiments import (
     improvement,
     order_of,
 )
-from legion.sweep.spec import parse_spec
+from legion.sweep.spec import parse_spec, select
+from legion.train.config import resolve_config, training_settings
 from runtools import legion
 
 COMMITTED = Path(__file__).resolve().parents[1] / "results" / "quick-heldout"
@@ -34,9 +35,9 @@ def committed(agent: str, seed: int) -> dict:
     return json.loads((COMMITTED / f"{agent}-seed{seed}.json").read_text())
 
 
-def gathered(tmp_path: Path, entries: list[tuple[dict, dict]]) -> Path:
+def gathered(tmp_path: Path, entries: list[tuple[dict, dict]], name: str = "results") -> Path:
     """A results folder as a sweep gathers it: index.json and one summary per trial."""
-    out = tmp_path / "results"
+    out = tmp_path / name
     out.mkdir()
     trials = []
     for i, (settings, summary) in enumerate(entries):
@@ -68,18 +69,78 @@ def test_every_recipe_is_a_valid_sweep_at_both_scales(name, scale):
     assert len(seeds) >= 3
 
 
-def test_the_ablation_recipe_is_a_variants_axis_with_the_full_method_first():
-    spec = get_experiment("ablations").spec("cpu")
+def test_the_ablation_recipe_is_a_variants_axis_beside_mains_legion():
+    exp = get_experiment("ablations")
+    spec = exp.spec("cpu")
     trials = spec.trials(Path("runs"))
-    assert len(trials) == len(ABLATIONS) * 3
+    assert len(trials) == len(ABLATIONS) * 3 and "full" not in ABLATIONS
     first = trials[0]
-    assert first.name == "variant-full_seed-0" and first.overrides() == ["seed=0"]
+    assert first.name == "variant-no-knowledge-space_seed-0"
+    assert first.overrides() == ["legion.knowledge_space=false", "seed=0"]
+    ((lender, only),) = exp.borrowed("cpu")
+    assert lender.experiment == "main" and lender.variants == {"legion": "full"}
+    assert only == {"agent": {"legion"}, "seed": {"0", "1", "2"}}
+    assert exp.borrowed("cpu", {"variant": {"hard-assignment"}}) == []
+    assert exp.own_only({"variant": {"full"}}) is None
     hard = [t for t in trials if dict(t.settings)["variant"] == "hard-assignment"][0]
     assert hard.overrides() == ["legion.assignment=hard", "seed=0"]
     with pytest.raises(LegionError, match="variants' axis"):
         parse_spec({"name": "x", "preset": "smoke", "grid": {"variant": [1]}})
     with pytest.raises(LegionError, match="variants must map"):
         parse_spec({"name": "x", "preset": "smoke", "grid": {"seed": [0]}, "variants": {"a": "b"}})
+
+
+@pytest.mark.parametrize("scale", SCALES)
+@pytest.mark.parametrize("name", [n for n, e in EXPERIMENTS.items() if e.borrows])
+def test_a_borrowed_cell_trains_exactly_as_the_borrower_would_have_run_it(name, scale):
+    """A variant taken from another experiment's sweep has the same training configuration
+    as the borrower's own trial of it would have (up to what a run only observes), on seeds
+    the lender runs."""
+    exp = get_experiment(name)
+    spec = exp.spec(scale)
+    for b, only in exp.borrowed(scale):
+        lender = get_experiment(b.experiment).spec(scale)
+        cells = select(lender.trials(Path(".")), only)
+        assert only["seed"] <= set(get_experiment(b.experiment).seeds(scale))
+        assert len(cells) == len(b.variants) * len(exp.seeds(scale))
+        for cell in cells:
+            settings = dict(cell.settings)
+            lent = resolve_config(lender.preset, lender.overrides + cell.overrides())
+            mine = resolve_config(
+                spec.preset,
+                spec.overrides + [f"{b.key}={settings[b.key]}", f"seed={settings['seed']}"],
+            )
+            assert training_settings(lent) == training_settings(mine), cell.name
+    # and what is observing only does differ, so the comparison is not vacuous
+    plain, observed = (resolve_config("cpu", o) for o in ([], ["diagnostics=true"]))
+    assert training_settings(plain) == training_settings(observed) and plain != observed
+    assert training_settings(plain) != training_settings(resolve_config("cpu", ["seed=9"]))
+
+
+def test_borrowed_trials_are_read_from_the_lenders_results_as_the_borrowers_variants(tmp_path):
+    gathered(tmp_path, heldout_entries(), "main-cpu")
+    clones = []
+    for s in (0, 1):  # legion's own summaries as the variant's stand-ins, relabelled
+        summary = committed("legion", s)
+        summary["config"]["config"]["legion"]["clone_weight"] = 1.0
+        clones.append(({"variant": "legion+clone", "seed": str(s)}, summary))
+    own = gathered(tmp_path, clones, "remedies-cpu")
+    exp = get_experiment("remedies")
+    entries = collect(exp, "cpu", own)
+    names = [(e.settings["variant"], e.seed) for e in entries]
+    assert names == [
+        *[(a, s) for a in ("legion", "finetune") for s in (0, 1, 2)],
+        ("legion+clone", 0),
+        ("legion+clone", 1),
+    ]
+    assert [e.settings.get("from") for e in entries] == ["main"] * 6 + [None] * 2
+    method, paired = exp.tables(entries)
+    assert [r[0] for r in method.rows] == ["legion", "finetune", "legion+clone"]
+    by_name = {r[0]: r for r in paired.rows}
+    # the stand-in is legion's own summaries: paired on the two shared seeds, exactly zero
+    assert by_name["legion+clone"][1] == "2" and by_name["legion+clone"][3] == "inside the noise"
+    written = build(exp, "cpu", own, tmp_path / "docs", "legion reproduce remedies --build-only")
+    assert "main's trials of the same seeds" in Path(written["markdown"]).read_text()
 
 
 def test_main_tables_are_the_means_and_paired_differences_of_the_summaries(tmp_path):
@@ -188,6 +249,11 @@ def test_the_plan_prices_trials_from_committed_summaries():
     assert by_name["variant-legion-clone_seed-0"][3].startswith("≥ ")
     assert by_name["variant-legion-clone_seed-0"][2] == "≥ " + legion_row[2]
     assert "a lower bound" in total and len(rows) == 9
+    # the paper's LEGION and the baselines are main's trials, listed once, under main/
+    assert [r[0] for r in rows[:4]] == [
+        f"main/agent-{a}_seed-0" for a in ("finetune", "perfect-memory", "packnet", "legion")
+    ]
+    assert "4 of them trials of another experiment's sweep" in total
 
 
 def test_the_command_lists_plans_and_names_unknown_experiments(tmp_path):

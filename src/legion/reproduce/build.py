@@ -59,8 +59,30 @@ def load_entries(results: Path) -> list[Entry]:
             for kind in AFTER_KINDS
             if (g := f.parent / f"{f.stem}.{kind}.json").is_file()
         }
-        entries.append(Entry(settings, json.loads(f.read_text()), extras))
+        entries.append(Entry(settings, json.loads(f.read_text()), extras, str(f)))
     return entries
+
+
+def lender_results(results: Path, lender: str, scale: str) -> Path:
+    """Where a lender's gathered summaries are, beside the borrower's
+    (``results/reproduce/NAME-SCALE``)."""
+    return Path(results).parent / f"{lender}-{scale}"
+
+
+def collect(experiment: Experiment, scale: str, results: Path) -> list[Entry]:
+    """The experiment's entries: first those it borrows (:class:`Borrow`) from the lenders'
+    gathered summaries beside ``results``, relabelled as its variants, then its own."""
+    borrowed = []
+    for b, only in experiment.borrowed(scale):
+        lender = lender_results(results, b.experiment, scale)
+        if not (lender / "index.json").is_file():
+            continue
+        for e in load_entries(lender):
+            value, seed = e.settings.get(b.key), e.settings.get("seed")
+            if value in only[b.key] and seed in only["seed"]:
+                settings = {"variant": b.variants[value], "seed": seed, "from": b.experiment}
+                borrowed.append(Entry(settings, e.summary, e.extras, e.path))
+    return borrowed + load_entries(results)
 
 
 def measure_after(experiment: Experiment, scale: str, root: Path, log=print) -> list[Path]:
@@ -97,7 +119,7 @@ def build(
     from legion.report.render import Section, write_report
     from legion.report.runs import load_runs
 
-    entries = load_entries(results)
+    entries = collect(experiment, scale, results)
     if not entries:
         raise LegionError(f"{results}: no finished trial to build {experiment.name} from")
     rows = experiment.headline(entries, scale)
@@ -108,8 +130,14 @@ def build(
         title=f"{experiment.title} ({experiment.name}, {scale} scale)",
         reference=experiment.reference,
     )
-    report = make_report(load_runs([f for _, f in read_index(results)]), options)
+    report = make_report(load_runs([Path(e.path) for e in entries]), options)
     spec = experiment.spec(scale)
+    lent = [
+        f"{b.experiment}'s trials of the same seeds "
+        f"({', '.join(f'{k} as {v}' if k != v else k for k, v in b.variants.items())}): the "
+        "same training configuration, so they run once"
+        for b in experiment.borrows
+    ]
     report.sections.insert(
         0,
         Section(
@@ -117,7 +145,8 @@ def build(
             [
                 f"Paper: {experiment.paper}",
                 f"Measured: {len(entries)} finished trial(s) of the sweep {spec.name} (preset "
-                f"{spec.preset}); rebuilt with `{command}`.",
+                f"{spec.preset}){''.join(f'; with {t}' for t in lent)}; rebuilt with "
+                f"`{command}`.",
                 *experiment.notes,
             ],
             tables=tables,
@@ -193,42 +222,37 @@ def plan(
     roots: list[str],
     only: dict[str, set[str]] | None = None,
 ) -> tuple[list[list[str]], str]:
-    """One row per trial (those matching ``only``, :func:`legion.sweep.spec.select`): name,
-    env steps, seconds per step (measured), CPU-hours; and a closing line with the total."""
+    """One row per trial (those matching ``only``, :func:`legion.sweep.spec.select`), first
+    the cells it borrows from other experiments' sweeps (named ``LENDER/TRIAL``): name, env
+    steps, seconds per step (measured), CPU-hours; and a closing line with the total."""
+    from legion.reproduce.experiments import get_experiment
     from legion.sweep.spec import select
-    from legion.tasks.streams import parse_stream
-    from legion.train.config import resolve_config
 
-    spec = experiment.spec(scale)
     costs = measured_costs(roots)
-    rows, total, unknown, bounds = [], 0.0, 0, 0
-    for trial in select(spec.trials(Path(".")), only or {}):
-        cfg = resolve_config(spec.preset, spec.overrides + trial.overrides())
-        stream = parse_stream(cfg.stream, cfg.steps_per_task, cfg.loops or None, cfg.seed)
-        steps = stream.total_steps
-        if cfg.mode == "multitask":
-            steps = cfg.steps_per_task * len(stream.unique_tasks)
-        shape = _shape(cfg.to_dict())
-        cost, at_least = costs.get(shape), ""
-        if cost is None and shape[5:] != PLAIN:
-            # a variant with extra work never timed: its plain method's cost, a lower bound
-            cost, at_least = costs.get(shape[:5] + PLAIN), "≥ "
-        if cost is None:
-            unknown += 1
-            rows.append([trial.name, f"{steps:,}", "not measured", "?"])
-            continue
-        hours = steps * cost[0] * spec.threads / 3600
-        total += hours
-        bounds += bool(at_least)
-        rows.append(
-            [
-                trial.name,
-                f"{steps:,}",
-                f"{at_least}{cost[0] * 1000:.1f} ms",
-                f"{at_least}{hours:.2f}",
-            ]
-        )
+    cells = [
+        (f"{b.experiment}/", get_experiment(b.experiment).spec(scale), lender_only)
+        for b, lender_only in experiment.borrowed(scale, only)
+    ]
+    own = experiment.own_only(only or {})
+    if own is not None:
+        cells.append(("", experiment.spec(scale), own))
+    rows, total, unknown, bounds, lent = [], 0.0, 0, 0, 0
+    for prefix, spec, sel in cells:
+        for trial in select(spec.trials(Path(".")), sel):
+            steps, per_step, text, hours = _price(spec, trial, costs)
+            rows.append([prefix + trial.name, steps, per_step, text])
+            lent += bool(prefix)
+            if hours is None:
+                unknown += 1
+                continue
+            total += hours
+            bounds += per_step.startswith("≥")
     line = f"{len(rows)} trials, {total:.1f} CPU-hours measured"
+    if lent:
+        line += (
+            f" ({lent} of them trials of another experiment's sweep that this one shares, "
+            "run once for both)"
+        )
     if bounds:
         line += (
             f" ({bounds} trial(s) priced at their plain method's cost, a lower bound: their "
@@ -237,3 +261,25 @@ def plan(
     if unknown:
         line += f" + {unknown} trial(s) whose method and size no committed summary has timed"
     return rows, line
+
+
+def _price(spec, trial, costs) -> tuple[str, str, str, float | None]:
+    """A trial's env steps, seconds per step and CPU-hours as text, and the hours (None where
+    no committed summary times its method and size)."""
+    from legion.tasks.streams import parse_stream
+    from legion.train.config import resolve_config
+
+    cfg = resolve_config(spec.preset, spec.overrides + trial.overrides())
+    stream = parse_stream(cfg.stream, cfg.steps_per_task, cfg.loops or None, cfg.seed)
+    steps = stream.total_steps
+    if cfg.mode == "multitask":
+        steps = cfg.steps_per_task * len(stream.unique_tasks)
+    shape = _shape(cfg.to_dict())
+    cost, at_least = costs.get(shape), ""
+    if cost is None and shape[5:] != PLAIN:
+        # a variant with extra work never timed: its plain method's cost, a lower bound
+        cost, at_least = costs.get(shape[:5] + PLAIN), "≥ "
+    if cost is None:
+        return f"{steps:,}", "not measured", "?", None
+    hours = steps * cost[0] * spec.threads / 3600
+    return f"{steps:,}", f"{at_least}{cost[0] * 1000:.1f} ms", f"{at_least}{hours:.2f}", hours

@@ -44,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _reproduce(args: argparse.Namespace) -> int:
     from legion.errors import LegionError
-    from legion.reproduce.build import build, copy_results, measure_after, plan
+    from legion.reproduce.build import build, copy_results, lender_results, measure_after, plan
     from legion.reproduce.experiments import EXPERIMENTS, get_experiment
     from legion.sweep.cli import backend_from_args
     from legion.sweep.live import LiveLog
@@ -63,7 +63,7 @@ def _reproduce(args: argparse.Namespace) -> int:
             print(f"{e.name:<11} {e.title}: {e.paper}")
         return 0
     exp = get_experiment(args.name)
-    spec = exp.spec(args.scale)
+    exp.spec(args.scale)  # a scale the experiment has
     tag = f"{exp.name}-{args.scale}"
     root = Path(args.out or f"runs/reproduce/{tag}")
     results = Path(args.results or f"results/reproduce/{tag}")
@@ -78,17 +78,44 @@ def _reproduce(args: argparse.Namespace) -> int:
             print(f"{r[0]:<{width}}  {r[1]:>12}  {r[2]:>12}  {r[3]}")
         print(total)
         return 0
+    # the cells it shares with other experiments run in the lenders' sweeps (Borrow)
+    parts = [
+        (
+            get_experiment(b.experiment),
+            root.parent / f"{b.experiment}-{args.scale}",
+            lender_results(results, b.experiment, args.scale),
+            lender_only,
+        )
+        for b, lender_only in exp.borrowed(args.scale, only)
+    ]
+    own = exp.own_only(only)
+    if own is not None:
+        parts.append((exp, root, results, own))
     if args.dry_run:
-        for trial in select(spec.trials(root), only):
-            print(" ".join(["legion", *trial_argv(spec, trial)[3:]]))
+        for part, part_root, _, part_only in parts:
+            part_spec = part.spec(args.scale)
+            for trial in select(part_spec.trials(part_root), part_only):
+                print(" ".join(["legion", *trial_argv(part_spec, trial)[3:]]))
         return 0
     if not args.build_only:
         live = LiveLog()
-        backend = backend_from_args(args, root)
-        outcome = run_sweep(spec, root, backend, live.line, table=live.table, only=only)
-        measure_after(exp, args.scale, root, live.line)
-        copy_results(root / "results", results)
-        if not all(c == 0 for c in outcome["codes"].values()):
+        failed = False
+        for part, part_root, part_results, part_only in parts:
+            if part is not exp:
+                live.line(f"{part.name}'s trials that {exp.name} shares, in {part_root}")
+            backend = backend_from_args(args, part_root)
+            outcome = run_sweep(
+                part.spec(args.scale),
+                part_root,
+                backend,
+                live.line,
+                table=live.table,
+                only=part_only,
+            )
+            measure_after(part, args.scale, part_root, live.line)
+            copy_results(part_root / "results", part_results)
+            failed |= not all(c == 0 for c in outcome["codes"].values())
+        if failed:
             print("some trials failed; the report is built from the finished ones")
     if not (results / "index.json").is_file():
         raise LegionError(

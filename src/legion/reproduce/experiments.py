@@ -56,6 +56,8 @@ class Entry:
     summary: dict[str, Any]
     extras: dict[str, Any] = field(default_factory=dict)
     """Measurements after training, by kind (``compose``: :mod:`legion.reproduce.commands`)."""
+    path: str = ""
+    """The summary file it was read from."""
 
     @property
     def seed(self) -> int:
@@ -93,6 +95,20 @@ HEADLINE_HEADER = ["experiment", "quantity", "paper", "ours (95 % CI)", "verdict
 
 
 @dataclass(frozen=True)
+class Borrow:
+    """Variants of an experiment that are trials of another experiment's sweep: the same
+    training configuration on the same seeds (up to :data:`legion.train.config.OBSERVING`),
+    so they run once, in the lender's sweep, and both experiments' tables read them."""
+
+    experiment: str
+    """The lender (an entry of :data:`EXPERIMENTS`)."""
+    key: str
+    """The lender's grid key whose values name the borrowed cells (e.g. ``agent``)."""
+    variants: dict[str, str]
+    """The lender's value of :attr:`key` -> the borrower's variant it stands for."""
+
+
+@dataclass(frozen=True)
 class Experiment:
     name: str
     title: str
@@ -110,6 +126,8 @@ class Experiment:
     after: str | None = None
     """A measurement of every finished trial after training (``compose``: the scene's
     long-horizon command, :mod:`legion.reproduce.commands`)."""
+    borrows: tuple[Borrow, ...] = ()
+    """Variants taken from another experiment's sweep instead of run again."""
 
     def spec(self, scale: str) -> SweepSpec:
         if scale not in self.grids:
@@ -123,6 +141,34 @@ class Experiment:
             threads=1,
             variants={k: list(v) for k, v in g.get("variants", {}).items()},
         )
+
+    def seeds(self, scale: str) -> list[str]:
+        """The seeds of the sweep at ``scale`` (as the grid's setting text)."""
+        return [str(s) for s in self.grids[scale]["grid"].get("seed", [])]
+
+    def borrowed(
+        self, scale: str, only: dict[str, set[str]] | None = None
+    ) -> list[tuple[Borrow, dict[str, set[str]]]]:
+        """Each lender and the ``--only`` selection of its sweep that holds this experiment's
+        borrowed cells at ``scale``, narrowed by this experiment's own ``only`` (its
+        ``variant`` and ``seed`` keys)."""
+        only = only or {}
+        out = []
+        for b in self.borrows:
+            values = {v for v, mine in b.variants.items() if mine in only.get("variant", {mine})}
+            seeds = set(self.seeds(scale)) & only.get("seed", set(self.seeds(scale)))
+            if values and seeds:
+                out.append((b, {b.key: values, "seed": seeds}))
+        return out
+
+    def own_only(self, only: dict[str, set[str]]) -> dict[str, set[str]] | None:
+        """``only`` for this experiment's own sweep: without the variants it borrows; None
+        where ``only`` selects borrowed variants alone."""
+        if "variant" not in only:
+            return only
+        lent = {v for b in self.borrows for v in b.variants.values()}
+        mine = only["variant"] - lent
+        return {**only, "variant": mine} if mine else None
 
 
 # ---------------------------------------------------------------------- shared pieces
@@ -406,8 +452,9 @@ def _loop_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
 
 # ---------------------------------------------------------------------- ablations
 
+#: The ablations, each LEGION with one part off; the full method ("full") is ``main``'s LEGION
+#: on the same seeds (:class:`Borrow`).
 ABLATIONS = {
-    "full": [],
     "no-knowledge-space": ["legion.knowledge_space=false"],
     "no-language": ["legion.language=false"],
     "no-generative-modules": ["legion.language_decoder=false", "legion.dynamics_decoder=false"],
@@ -456,10 +503,10 @@ def _ablation_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
 
 # ---------------------------------------------------------------------- remedies
 
-#: LEGION's remedies for forgetting, each on top of the paper's method, beside the baselines
-#: it must beat (issue "LEGION keeps what it learns"); every run measures its diagnostics.
+#: LEGION's remedies for forgetting, each on top of the paper's method; every run measures
+#: its diagnostics. The paper's LEGION and the baselines it must beat are ``main``'s runs of
+#: the same seeds (:data:`REMEDY_REFERENCES`).
 REMEDIES = {
-    "legion": ["agent=legion"],
     "legion+clone": ["agent=legion", "legion.clone_weight=1.0"],
     "legion+clone-task": ["agent=legion", "legion.clone_weight=1.0", "legion.clone_index=task"],
     "legion+clone+critic": [
@@ -469,10 +516,8 @@ REMEDIES = {
     ],
     "legion+heads": ["agent=legion", "legion.heads=8"],
     "legion+balanced": ["agent=legion", "replay.policy=balanced"],
-    "packnet": ["agent=packnet"],
-    "perfect-memory": ["agent=perfect-memory"],
-    "finetune": ["agent=finetune"],
 }
+REMEDY_REFERENCES = ("legion", "packnet", "perfect-memory", "finetune")
 
 
 def _remedy_tables(entries: list[Entry]) -> list[Table]:
@@ -790,6 +835,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             _ablation_headline,
             reference="legion",
             claim="each ablation less stable (curves)",
+            borrows=(Borrow("main", "agent", {"legion": "full"}),),
         ),
         Experiment(
             "remedies",
@@ -814,6 +860,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             _remedy_headline,
             reference="legion",
             claim="forgetting 0.00",
+            borrows=(Borrow("main", "agent", {a: a for a in REMEDY_REFERENCES}),),
         ),
         Experiment(
             "multitask",

@@ -105,6 +105,33 @@ class TrainConfig:
         return cls(**data, sac=sac, replay=replay, legion=legion, method=method)
 
 
+#: Settings that change what a run records or shows, not how it trains (dotted for nested
+#: options): two runs that differ only in these train identically, step for step. The
+#: diagnostics and LEGION's probe restore every random stream they draw from
+#: (tests/test_diagnostics.py), which is what lets one experiment's runs stand for another's.
+OBSERVING = (
+    "diagnostics",
+    "diagnostic_episodes",
+    "diagnostic_states",
+    "diagnostic_batch",
+    "legion.probe_every_task",
+    "progress",
+    "tensorboard",
+)
+
+
+def training_settings(cfg: TrainConfig) -> dict[str, Any]:
+    """The configuration as flat ``dotted.key -> value`` without :data:`OBSERVING`: equal
+    for two runs that train identically."""
+    flat: dict[str, Any] = {}
+    for key, value in cfg.to_dict().items():
+        if isinstance(value, dict):
+            flat.update({f"{key}.{k}": v for k, v in value.items()})
+        else:
+            flat[key] = value
+    return {k: v for k, v in flat.items() if k not in OBSERVING}
+
+
 #: Training modes: tasks one after another, or all tasks at once.
 MODES = ("lifelong", "multitask")
 #: Evaluation protocols (``eval_protocol``).
