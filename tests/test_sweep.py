@@ -108,12 +108,20 @@ def test_only_selects_trials_by_their_settings_and_names_what_does_not_exist(tmp
 
 
 def test_a_sweep_run_in_parts_fills_one_folder_and_gathers_every_finished_trial(tmp_path):
-    spec = spec_of({"agent": ["finetune"], "seed": [0, 1]})
+    observed = [*SMALL, "diagnostics=true", "diagnostic_episodes=1", "diagnostic_states=8"]
+    grid = {"agent": ["finetune"], "seed": [0, 1]}
+    spec = parse_spec({"name": "t", "preset": "smoke", "grid": grid, "overrides": observed})
     root = tmp_path / "sweep"
     first = run_sweep(spec, root, LocalBackend(jobs=1, poll_s=0.2), log=quiet, only={"seed": {"1"}})
     assert list(first["codes"]) == ["agent-finetune_seed-1"]
-    states = {e["trial"]: e["state"] for e in load_index(root)["trials"]}
+    index = load_index(root)
+    states = {e["trial"]: e["state"] for e in index["trials"]}
     assert states == {"agent-finetune_seed-0": "pending", "agent-finetune_seed-1": "done"}
+    # the run's diagnostics are gathered beside its summary
+    records = index["trials"][1]["records"]
+    assert records == {"diagnostics": "agent-finetune_seed-1.diagnostics.csv"}
+    gathered = (root / "results" / records["diagnostics"]).read_text()
+    assert gathered == (root / "trials" / "agent-finetune_seed-1" / "diagnostics.csv").read_text()
     rest = run_sweep(spec, root, LocalBackend(jobs=1, poll_s=0.2), log=quiet)
     assert list(rest["codes"]) == ["agent-finetune_seed-0"]  # the finished one is skipped
     assert [e["state"] for e in load_index(root)["trials"]] == ["done", "done"]

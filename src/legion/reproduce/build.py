@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import csv
 import glob
 import json
 import shutil
@@ -49,16 +50,35 @@ def read_index(results: Path) -> list[tuple[dict[str, Any], Path]]:
 AFTER_KINDS = ("compose",)
 
 
+def read_records(path: Path) -> list[dict[str, Any]]:
+    """A gathered record (``TRIAL.KIND.csv``) as rows, numbers as floats."""
+    with open(path, newline="") as fh:
+        return [{k: _number(v) for k, v in row.items()} for row in csv.DictReader(fh)]
+
+
+def _number(text: str) -> Any:
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
 def load_entries(results: Path) -> list[Entry]:
-    """The finished trials of a gathered sweep with their run summaries, and what was
-    measured after training (``TRIAL.KIND.json`` beside ``TRIAL.json``) as their extras."""
+    """The finished trials of a gathered sweep with their run summaries, and as their extras
+    what was measured after training (``TRIAL.KIND.json`` beside ``TRIAL.json``) and the
+    run's records (``TRIAL.KIND.csv``, :data:`legion.sweep.run.RECORDS`)."""
+    from legion.sweep.run import RECORDS
+
     entries = []
     for settings, f in read_index(results):
-        extras = {
+        extras: dict[str, Any] = {
             kind: json.loads(g.read_text())
             for kind in AFTER_KINDS
             if (g := f.parent / f"{f.stem}.{kind}.json").is_file()
         }
+        for kind in RECORDS:
+            if (g := f.parent / f"{f.stem}.{kind}.csv").is_file():
+                extras[kind] = read_records(g)
         entries.append(Entry(settings, json.loads(f.read_text()), extras, str(f)))
     return entries
 
@@ -150,6 +170,7 @@ def build(
                 *experiment.notes,
             ],
             tables=tables,
+            figures=experiment.figures(entries) if experiment.figures else [],
         ),
     )
     written = write_report(report, Path(out))
@@ -161,9 +182,10 @@ def build(
 
 
 def copy_results(sweep_results: Path, results: Path) -> None:
-    """The gathered summaries and index of a sweep, copied to where they are committed."""
+    """The gathered summaries, records and index of a sweep, copied to where they are
+    committed."""
     results.mkdir(parents=True, exist_ok=True)
-    for f in Path(sweep_results).glob("*.json"):
+    for f in [*Path(sweep_results).glob("*.json"), *Path(sweep_results).glob("*.csv")]:
         shutil.copyfile(f, results / f.name)
 
 

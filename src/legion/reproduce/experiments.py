@@ -36,7 +36,9 @@ import numpy as np
 from legion.errors import LegionError, closest
 from legion.metrics.aggregate import aggregate_seeds
 from legion.metrics.statistics import paired_difference
+from legion.report.render import FigureItem
 from legion.report.tables import Table, fmt_ci
+from legion.reproduce.mechanisms import mechanism_figure, mechanism_table, probe_table
 from legion.sweep.spec import SweepSpec
 from legion.train.config import CPU_STREAM, TABLE_STREAM
 
@@ -128,6 +130,8 @@ class Experiment:
     long-horizon command, :mod:`legion.reproduce.commands`)."""
     borrows: tuple[Borrow, ...] = ()
     """Variants taken from another experiment's sweep instead of run again."""
+    figures: Callable[[list[Entry]], list[FigureItem]] | None = None
+    """Figures of the experiment's own, beside its tables."""
 
     def spec(self, scale: str) -> SweepSpec:
         if scale not in self.grids:
@@ -256,7 +260,27 @@ def _main_tables(entries: list[Entry]) -> list[Table]:
         )
     ]
     p = _paired_table("Paired against LEGION", groups, "legion")
-    return out + ([p] if p else [])
+    return out + ([p] if p else []) + _mechanism_tables(groups)
+
+
+def _mechanism_tables(groups: dict[str, list[Entry]]) -> list[Table]:
+    """The diagnostics by age and the probe, where the runs recorded them."""
+    return [t for t in (mechanism_table(groups), probe_table(groups)) if t is not None]
+
+
+def _mechanism_figures(key: Callable[[Entry], str]) -> Callable[[list[Entry]], list[FigureItem]]:
+    def figures(entries: list[Entry]) -> list[FigureItem]:
+        png = mechanism_figure(by(entries, key))
+        if png is None:
+            return []
+        caption = (
+            "Every seen task at every task end, by the task ends since it was trained: "
+            "held-out success, the critic's value error, the action drift and the critics' "
+            "gradient cosine with the current task; mean over seeds, 95 % bootstrap band."
+        )
+        return [FigureItem("mechanisms.png", "Why old tasks are lost", caption, png)]
+
+    return figures
 
 
 def _main_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
@@ -528,7 +552,7 @@ def _remedy_tables(entries: list[Entry]) -> list[Table]:
     )
     out = [_method_table("LEGION's remedies and the baselines", groups, note)]
     p = _paired_table("Paired against the paper's LEGION", groups, "legion")
-    return out + ([p] if p else [])
+    return out + ([p] if p else []) + _mechanism_tables(groups)
 
 
 def _remedy_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
@@ -720,6 +744,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             _main_tables,
             _main_headline,
             reference="legion",
+            figures=_mechanism_figures(lambda e: e.agent),
             claim="P(T) 0.84, forgetting 0.00",
         ),
         Experiment(
@@ -859,6 +884,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             _remedy_tables,
             _remedy_headline,
             reference="legion",
+            figures=_mechanism_figures(variant_of),
             claim="forgetting 0.00",
             borrows=(Borrow("main", "agent", {a: a for a in REMEDY_REFERENCES}),),
         ),

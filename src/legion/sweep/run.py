@@ -2,8 +2,10 @@
 
 The sweep folder holds ``spec.yaml`` (the spec as run), ``sweep.json`` (spec, backend, code,
 machine), ``trials/NAME/`` (one ordinary run folder per cell, with ``trials/NAME.log``) and
-``results/`` (each finished trial's ``summary.json`` as ``NAME.json``, and ``index.json``:
-every trial's settings, state and summary file) — the input of ``legion report``.
+``results/`` (each finished trial's ``summary.json`` as ``NAME.json``, its measurement
+records where the run wrote them (:data:`RECORDS`: ``NAME.diagnostics.csv``,
+``NAME.probe.csv``), and ``index.json``: every trial's settings, state and files) — the input
+of ``legion report``.
 """
 
 from __future__ import annotations
@@ -91,8 +93,14 @@ def run_sweep(
     return {"codes": codes, "index": index}
 
 
+#: A run's measurement records that are gathered beside its summary, where it wrote them
+#: (``diagnostics=true``: :mod:`legion.train.diagnostics`; LEGION's probe at every task end).
+RECORDS = ("diagnostics", "probe")
+
+
 def gather(spec: SweepSpec, root: Path, trials: list[Trial]) -> dict[str, Any]:
-    """Copy each finished trial's summary into ``results/`` and write ``index.json``."""
+    """Copy each finished trial's summary and records into ``results/`` and write
+    ``index.json``."""
     out = root / "results"
     out.mkdir(parents=True, exist_ok=True)
     entries = []
@@ -108,6 +116,10 @@ def gather(spec: SweepSpec, root: Path, trials: list[Trial]) -> dict[str, Any]:
         if status.state == "done":
             shutil.copyfile(trial.out / "summary.json", out / f"{trial.name}.json")
             entry["summary"] = f"{trial.name}.json"
+            for kind in RECORDS:
+                if (trial.out / f"{kind}.csv").is_file():
+                    shutil.copyfile(trial.out / f"{kind}.csv", out / f"{trial.name}.{kind}.csv")
+                    entry.setdefault("records", {})[kind] = f"{trial.name}.{kind}.csv"
         entries.append(entry)
     index = {"sweep": spec.name, "preset": spec.preset, "gathered": now(), "trials": entries}
     atomic_write_json(out / "index.json", index)
