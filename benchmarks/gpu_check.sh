@@ -2,7 +2,8 @@
 # The GPU check: one script for a machine with a CUDA GPU, about ten minutes in all.
 #   1. the cuda-marked tests (exact resume on the GPU, the copy path reaching the encoder);
 #   2. updates/s and env-steps/s at the paper's sizes (actor and twin critics 4x300),
-#      batch 128 and 512, fp32 and bf16, with the GPU's measured GEMM peak;
+#      batch 128 and 512, fp32 and bf16, with the GPU's measured GEMM peak; the loop with
+#      batches copied from the host and gathered from the storage mirrored on the GPU;
 #   3. a short learning check: the default suite's reach check, on the GPU.
 # Run from the repository root with the project installed (make test's .venv, or any
 # environment with a CUDA build of torch 2.13.0): bash benchmarks/gpu_check.sh [OUT_DIR]
@@ -22,7 +23,7 @@ echo "== cuda tests" | tee "$OUT/tests.txt"
 timeout 240 "$PY" -m pytest -q -m cuda tests/test_cuda.py 2>&1 | tee -a "$OUT/tests.txt" || status=1
 echo "== throughput, paper sizes" | tee "$OUT/throughput.txt"
 timeout 300 "$PY" benchmarks/learner_throughput.py --device cuda --hidden 300 --layers 4 \
-  --style paper --batches 128 512 --seconds 4 --steps 600 --repeats 1 2>&1 | tee -a "$OUT/throughput.txt" || status=1
+  --style paper --batches 128 512 --seconds 4 --steps 600 --repeats 1 --gathers host device 2>&1 | tee -a "$OUT/throughput.txt" || status=1
 echo "== learning check (reach, 15k steps, held-out layouts)" | tee "$OUT/learning.txt"
 timeout 300 "$PY" -c "
 from legion.train.config import resolve_config

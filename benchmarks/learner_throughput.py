@@ -13,7 +13,7 @@ Prints, for the given network sizes and batch sizes, in one run on one machine:
   updates per env step), side by side with ``plain`` in the same run.
 
     python benchmarks/learner_throughput.py [--hidden 300 --layers 4] [--batches 128 512]
-        [--device cuda]
+        [--device cuda] [--gathers host device]
     python benchmarks/learner_throughput.py --recipes plain layernorm simba crossq utd2-resets
 """
 
@@ -160,6 +160,12 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=600, help="env steps per end-to-end run")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--device", default="cpu", help="cpu or cuda")
+    ap.add_argument(
+        "--gathers",
+        nargs="+",
+        default=["auto"],
+        help="replay.gather values of the end-to-end loop (host, device: legion.replay.device)",
+    )
     ap.add_argument("--recipes", nargs="+", help="compare these recipes instead")
     ap.add_argument("--sizes", nargs="+", default=["quick", "paper"], help="with --recipes")
     args = ap.parse_args()
@@ -175,7 +181,8 @@ def main() -> None:
     print()
     head = (
         f"{'batch':>6} {'precision':>9} {'updates/s':>10} {'GFLOP/upd':>10} {'GFLOP/s':>8} "
-        f"{'% peak':>7} {'LEGION env-steps/s':>19} {'SB3 env-steps/s':>16} {'ratio':>6}"
+        f"{'% peak':>7} {'gather':>7} {'LEGION env-steps/s':>19} {'SB3 env-steps/s':>16} "
+        f"{'ratio':>6}"
     )
     print(head)
     for batch in args.batches:
@@ -192,17 +199,19 @@ def main() -> None:
             )
             flops = SAC(12, 4, 0, 10, cfg).update_flops(batch) / 1e9
             peak = p16 if bf16 else p32
-            e2e = statistics.median(
-                legion_env_steps_per_s(cfg, args.steps, dev) for _ in range(args.repeats)
-            )
             sb3 = None if bf16 or dev != "cpu" else sb3_env_steps_per_s(cfg, args.steps)
             sb3_txt = f"{sb3:16.1f}" if sb3 else f"{'-':>16}"
-            ratio = f"{e2e / sb3:6.2f}" if sb3 else f"{'-':>6}"
-            print(
-                f"{batch:>6} {'bf16' if bf16 else 'fp32':>9} {ups:>10.1f} {flops:>10.2f} "
-                f"{ups * flops:>8.0f} {100 * ups * flops / peak:>6.0f}% {e2e:>19.1f} "
-                f"{sb3_txt} {ratio}"
-            )
+            for gather in args.gathers:
+                e2e = statistics.median(
+                    legion_env_steps_per_s(cfg, args.steps, dev, (f"replay.gather={gather}",))
+                    for _ in range(args.repeats)
+                )
+                ratio = f"{e2e / sb3:6.2f}" if sb3 else f"{'-':>6}"
+                print(
+                    f"{batch:>6} {'bf16' if bf16 else 'fp32':>9} {ups:>10.1f} {flops:>10.2f} "
+                    f"{ups * flops:>8.0f} {100 * ups * flops / peak:>6.0f}% {gather:>7} "
+                    f"{e2e:>19.1f} {sb3_txt} {ratio}"
+                )
     print()
     print(f"networks: actor and twin critics {args.layers}x{args.hidden} ({args.style})")
     print(f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}")

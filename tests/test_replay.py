@@ -672,3 +672,48 @@ def test_large_overwrites_rebuild_a_consistent_index(name):
         batch = buf.sample_uniform(n, tasks=[task], replace=False)
         assert set(batch.task.tolist()) == {task}
         assert {int(r) for r in batch.reward} == {r for r, t in stored(buf).items() if t == task}
+
+
+# --------------------------------------------------------------------- device mirror
+
+
+@pytest.mark.parametrize("name", list(make_all()))
+def test_batches_gathered_on_the_device_are_the_host_paths_through_eviction_and_reload(
+    name, tmp_path
+):
+    """DeviceReplay (here on the CPU "device") draws through the buffer's own random stream
+    and gathers from its mirror: the same batches as ``sample``, while transitions are added
+    one by one and in batches, old ones evicted, and after the buffer is reloaded."""
+    import torch
+
+    from legion.replay.device import DeviceReplay
+
+    host, mirrored = make_all()[name], make_all()[name]
+    device = DeviceReplay(mirrored, 16, "cpu")
+    n = 0
+    for task, (one, many) in enumerate([(30, 120), (50, 0), (0, 400), (40, 80)]):
+        for add in (fill, fill_batch):
+            count = one if add is fill else many
+            if count:
+                for b in (host, mirrored):
+                    add(b, np.arange(n, n + count), task)
+                n += count
+            for _ in range(3):
+                want = host.sample(16)
+                got = device.sample()
+                for f in ("obs", "action", "reward", "next_obs", "terminal", "task"):
+                    assert np.array_equal(getattr(got, f).numpy(), getattr(want, f)), f
+    assert device.rows <= max(mirrored.high_water, 1024)
+    assert np.array_equal(host.data_ratio()[1], mirrored.data_ratio()[1])
+    # a reloaded buffer is copied again as a whole
+    mirrored.save(tmp_path / "buf")
+    again = make_all()[name]
+    device = DeviceReplay(again, 16, "cpu")
+    with pytest.raises(LegionError, match="empty replay buffer"):
+        device.sample()
+    again.load(tmp_path / "buf")
+    host.load(tmp_path / "buf")
+    for _ in range(3):
+        want, got = host.sample(16), device.sample()
+        assert torch.equal(got.obs, torch.from_numpy(want.obs))
+    assert device.sync() == 0  # nothing written since the last batch

@@ -1,5 +1,6 @@
-"""The SAC update through the device-copy path (every batch copied, as off the CPU) equals the
-CPU path, and the methods' contract with the loop has no import circle."""
+"""The SAC update through the device-copy path (every batch copied, as off the CPU) and through
+the storage mirrored on the device equals the CPU path, and the methods' contract with the
+loop has no import circle."""
 
 import subprocess
 import sys
@@ -41,28 +42,41 @@ def encoder_of(learner):
     return [p.detach().clone() for p in learner.method.model.encoder_parameters()]
 
 
+#: The update's three ways to its batch: the host's arrays shared with torch (the CPU path),
+#: a copy of every sampled batch (the host path off the CPU), and a mirror of the storage on
+#: the device gathered there (replay.gather=device, the default off the CPU).
+PATHS = {"host": (False, "host"), "copy": (True, "host"), "device": (False, "device")}
+
+
 @pytest.mark.parametrize("detach", ["true", "false"])
-def test_the_copy_path_gives_the_cpu_paths_losses_and_parameters(tmp_path, detach):
+def test_every_batch_path_gives_the_cpu_paths_losses_and_parameters(tmp_path, detach):
     runs = {}
-    for copy in (False, True):
+    for path, (copy, gather) in PATHS.items():
         torch.manual_seed(0)
-        learner = learner_with_data(tmp_path, f"{copy}", copy, f"legion.detach_z={detach}")
+        learner = learner_with_data(
+            tmp_path, path, copy, f"legion.detach_z={detach}", f"replay.gather={gather}"
+        )
+        assert (learner.device_replay is not None) == (gather == "device")
         before = encoder_of(learner)
         for step in range(6):
             learner.pos.global_step = learner.pos.step = step
             learner._update()
-        runs[copy] = (learner, before)
-    (cpu, cpu_before), (copied, copied_before) = runs[False], runs[True]
-    torch.testing.assert_close(cpu.stats.state()[0], copied.stats.state()[0])
-    for a, b in zip(cpu.sac.parameters(), copied.sac.parameters()):
-        torch.testing.assert_close(a, b, rtol=0, atol=0)
+        runs[path] = (learner, before)
+    cpu, cpu_before = runs["host"]
     cpu_moved = [not torch.equal(a, b) for a, b in zip(cpu_before, encoder_of(cpu))]
-    copy_moved = [not torch.equal(a, b) for a, b in zip(copied_before, encoder_of(copied))]
     # the encoder always moves by its own (upstream) updates; with detach_z=false SAC's
-    # gradient reaches it too, on both paths alike
-    assert any(cpu_moved) and cpu_moved == copy_moved
-    for a, b in zip(encoder_of(cpu), encoder_of(copied)):
-        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    # gradient reaches it too, on every path alike
+    assert any(cpu_moved)
+    for path in ("copy", "device"):
+        other, other_before = runs[path]
+        torch.testing.assert_close(cpu.stats.state()[0], other.stats.state()[0])
+        for a, b in zip(cpu.sac.parameters(), other.sac.parameters()):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+        moved = [not torch.equal(a, b) for a, b in zip(other_before, encoder_of(other))]
+        assert moved == cpu_moved, path
+        for a, b in zip(encoder_of(cpu), encoder_of(other)):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+        assert np.array_equal(cpu.buffer.data_ratio()[1], other.buffer.data_ratio()[1])
 
 
 def test_with_detach_off_the_sac_loss_reaches_the_encoder_on_the_copy_path(tmp_path):
@@ -103,3 +117,35 @@ def test_methods_get_the_contracts_view_and_nothing_else(tmp_path):
     with pytest.raises(AttributeError):
         view.anything = 1
     assert view.pos is learner.pos and view.sac is learner.sac
+
+
+def test_a_run_gathering_on_the_device_trains_and_resumes_as_the_host_path(tmp_path, monkeypatch):
+    """LEGION (its own draws from the buffer included) with the storage mirrored on the
+    CPU "device": the host path's curves, also when it crashes after a checkpoint and resumes
+    (the mirror is copied again from the reloaded buffer)."""
+    import runtools
+    from runtools import assert_same_curves
+
+    tiny = [*runtools.TINY, "eval_layouts=1"]
+    Learner(resolve_config("smoke", tiny), tmp_path / "host").train()
+
+    class Crash(Exception):
+        pass
+
+    checkpoint = Learner.checkpoint
+
+    def crash_after_300(self):
+        path = checkpoint(self)
+        if self.pos.global_step == 300:
+            raise Crash
+        return path
+
+    device = [*tiny, "replay.gather=device"]
+    monkeypatch.setattr(Learner, "checkpoint", crash_after_300)
+    with pytest.raises(Crash):
+        Learner(resolve_config("smoke", device), tmp_path / "device").train()
+    monkeypatch.setattr(Learner, "checkpoint", checkpoint)
+    resumed = Learner(resolve_config("smoke", device), tmp_path / "device", resume=True)
+    assert resumed.device_replay is not None
+    resumed.train()
+    assert_same_curves(tmp_path / "device", tmp_path / "host")

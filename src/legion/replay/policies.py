@@ -435,6 +435,10 @@ class ReplayConfig:
     """balanced only: "reservoir" (default) or "fifo" storage."""
     record_every: int = 1000
     """Samples aggregated into one data-ratio record (Fig. 4b)."""
+    gather: str = "auto"
+    """Where training batches are gathered: host (sampled into NumPy arrays, each batch copied
+    to the device), device (the storage mirrored on the device, legion.replay.device; the
+    same transitions), auto (device off the CPU, host on it)."""
 
     def build(self, obs_dim: int, action_dim: int = 4, seed: int = 0) -> ReplayBuffer:
         """The buffer these settings describe."""

@@ -71,6 +71,10 @@ class ReplayBuffer:
         self._hw = 0  # high-water mark: slots >= _hw were never written
         self._n_added = 0
         self._placement: Placement = self._make_placement()
+        #: slots written since the last :meth:`take_written`, once a mirror asks for them
+        #: (:meth:`track_writes`); None: every stored slot (after a load)
+        self._written: list[np.ndarray] | None = None
+        self._tracking = False
 
     def _make_placement(self) -> Placement:
         """Where new transitions go; set by each policy."""
@@ -186,6 +190,8 @@ class ReplayBuffer:
         self._next_obs[slot] = next_obs
         self._terminal[slot] = terminal
         self._task[slot] = tid
+        if self._tracking and self._written is not None:
+            self._written.append(np.array([slot], np.int64))
 
     def add_batch(
         self,
@@ -282,6 +288,8 @@ class ReplayBuffer:
         self._reward[slots] = reward
         self._next_obs[slots] = next_obs
         self._terminal[slots] = terminal
+        if self._tracking and self._written is not None:
+            self._written.append(np.asarray(slots, np.int64))
 
     def _rebuild_index(self) -> None:
         slots = np.flatnonzero(self._task[: self._hw] >= 0)
@@ -331,6 +339,36 @@ class ReplayBuffer:
             raise LegionError(f"no stored transitions of tasks {wanted} (stored: {self.task_ids})")
         return np.asarray(ranks, dtype=np.int64)
 
+    # --------------------------------------------------- mirrors of the storage
+    def track_writes(self) -> None:
+        """Start recording the slots written, for a copy of the storage elsewhere
+        (:class:`legion.replay.device.DeviceReplay`); the first :meth:`take_written` then
+        returns every stored slot."""
+        self._tracking = True
+        self._written = None
+
+    def take_written(self) -> np.ndarray:
+        """The distinct slots written since the last call (every stored slot on the first call
+        and after a load), ascending."""
+        if self._written is None:
+            slots = np.arange(self._hw, dtype=np.int64)
+        elif self._written:
+            slots = np.unique(np.concatenate(self._written))
+        else:
+            slots = np.zeros(0, np.int64)
+        self._written = []
+        return slots
+
+    @property
+    def high_water(self) -> int:
+        """One past the highest slot ever written."""
+        return self._hw
+
+    def rows(self, slots: np.ndarray, out: Batch | None = None) -> Batch:
+        """The stored rows of ``slots`` (what :meth:`sample` returns for the slots it draws)."""
+        return self._gather(np.asarray(slots, np.int64), out)
+
+    # ---------------------------------------------------------------- sampling
     def sample(
         self,
         batch_size: int,
@@ -347,6 +385,11 @@ class ReplayBuffer:
         :meth:`Batch.allocate`). ``record`` adds the batch's per-task counts to the
         data-ratio record (the paper's Fig. 4b). Transitions are drawn with replacement.
         """
+        return self._gather(self.draw(batch_size, tasks, record=record), out)
+
+    def draw(self, batch_size: int, tasks: Any = None, *, record: bool = True) -> np.ndarray:
+        """The slots of the batch :meth:`sample` gives (the same draws of the same random
+        stream), without gathering their rows."""
         b = check_positive(batch_size, "batch_size")
         index = self._index
         ranks = None if tasks is None and not self._composes else self._selected_ranks(tasks)
@@ -369,10 +412,10 @@ class ReplayBuffer:
             if record:
                 counts_by_rank = np.zeros(index.n_blocks, np.int64)
                 counts_by_rank[ranks] = quotas
-        batch = self._gather(np.take(index.order, pos), out)
+        slots = np.take(index.order, pos)
         if record:
             self._ratio.observe(counts_by_rank, self._n_added)
-        return batch
+        return slots
 
     def sample_uniform(self, n: int, tasks: Any = None, *, replace: bool = True) -> Batch:
         """``n`` transitions drawn uniformly from all stored ones (or those of ``tasks``).
@@ -601,6 +644,7 @@ class ReplayBuffer:
 
         # Everything checked: overwrite this buffer.
         self._hw = hw
+        self._written = None  # a mirror copies everything again
         self._obs[:hw] = loaded["obs"]
         self._action[:hw] = loaded["action"]
         self._reward[:hw] = loaded["reward"]

@@ -62,8 +62,9 @@ class TrainStats:
     """The :data:`~legion.agents.sac.STAT_NAMES` of every update since the last row, one
     preallocated tensor (no host sync per update)."""
 
-    def __init__(self, rows: int) -> None:
-        self.stats = torch.zeros(rows, len(STAT_NAMES))
+    def __init__(self, rows: int, device: str | torch.device = "cpu") -> None:
+        # on the update's device: writing a row is a device-side copy, not a host sync
+        self.stats = torch.zeros(rows, len(STAT_NAMES), device=device)
         self.steps = np.zeros(rows, dtype=np.int64)
         self.n = 0
 
@@ -99,7 +100,7 @@ class TrainStats:
         return mean
 
     def state(self) -> tuple[torch.Tensor, list[int]]:
-        return self.stats[: self.n].clone(), self.steps[: self.n].tolist()
+        return self.stats[: self.n].cpu().clone(), self.steps[: self.n].tolist()
 
     def load(self, stats: torch.Tensor, steps: list[int]) -> None:
         n = len(steps)

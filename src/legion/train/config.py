@@ -383,6 +383,13 @@ def validate(cfg: TrainConfig) -> None:
     if cfg.mode not in MODES:
         raise LegionError(f"config key mode must be one of {', '.join(MODES)}, got {cfg.mode!r}")
     check_layout_mode(cfg.layout_mode)
+    from legion.replay.device import GATHER
+
+    if cfg.replay.gather not in GATHER:
+        raise LegionError(
+            f"config key replay.gather must be one of {', '.join(GATHER)}, "
+            f"got {cfg.replay.gather!r}"
+        )
     if cfg.eval_protocol not in EVAL_PROTOCOLS:
         raise LegionError(
             f"config key eval_protocol must be one of {', '.join(EVAL_PROTOCOLS)}, "

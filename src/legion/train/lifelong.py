@@ -35,6 +35,7 @@ from legion.agents.policy import build_policy
 from legion.agents.sac import SAC
 from legion.errors import LegionError, NonFiniteError
 from legion.replay import Batch
+from legion.replay.device import DeviceReplay, gathers_on_device
 from legion.tasks.catalogue import load_catalogue
 from legion.tasks.env import ACTION_DIM, OBS_LAYOUTS, NonFiniteObservation, TaskEnv
 from legion.tasks.evaluate import EvalResult, Evaluator
@@ -140,7 +141,7 @@ class Learner:
         self.evals: list[dict[str, Any]] = []
         self.update_debt = 0.0
         self.n_updates = 0
-        self.stats = TrainStats(max(cfg.log_every, 1) * 4)
+        self.stats = TrainStats(max(cfg.log_every, 1) * 4, self.device)
         self.clock = RunClock()
         self.stop = StopRequest()
         self._batch = Batch.allocate(cfg.sac.batch_size, self.obs_dim, ACTION_DIM)
@@ -148,6 +149,12 @@ class Learner:
         #: copy every sampled batch to the device (off the CPU; on the CPU the torch batch
         #: shares the sampled arrays' memory). Tests set it on the CPU to run the copy path.
         self.copy_batches = self.device.type != "cpu"
+        #: the storage mirrored on the device, batches gathered there (replay.gather)
+        self.device_replay = (
+            DeviceReplay(self.buffer, cfg.sac.batch_size, self.device)
+            if gathers_on_device(cfg.replay.gather, self.device)
+            else None
+        )
         self.eval_layouts, self.evaluator, self.train_evaluator = make_evaluators(
             cfg, self.tasks, self.catalogue
         )
@@ -219,8 +226,11 @@ class Learner:
     # ------------------------------------------------------------------ updating
 
     def _update(self) -> None:
-        self.buffer.sample(self.cfg.sac.batch_size, out=self._batch)
-        b = self._batch.to_torch(self.device) if self.copy_batches else self._tbatch
+        if self.device_replay is not None:
+            b = self.device_replay.sample()
+        else:
+            self.buffer.sample(self.cfg.sac.batch_size, out=self._batch)
+            b = self._batch.to_torch(self.device) if self.copy_batches else self._tbatch
         ctx, next_ctx = self.method.contexts(b)
         stats = self.sac.update(
             b,
