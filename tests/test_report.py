@@ -193,6 +193,7 @@ def test_comparison_table_has_one_row_per_method(report, runs):
         assert cell["forward transfer"] == f"{mean_forward_transfer(matrix):.2f}"
         assert cell["wall time (s)"] == f"{s['train_seconds'] + s['eval_seconds']:.0f}"
         assert cell["env steps/s"] == f"{s['global_step'] / s['train_seconds']:.0f}"
+        assert s["cpu_seconds"] > 0 and cell["CPU time (s)"] == f"{s['cpu_seconds']:.0f}"
 
 
 def _chromium() -> str | None:

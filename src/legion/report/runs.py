@@ -146,6 +146,8 @@ class RunRecord:
     train_seconds: float
     eval_seconds: float
     knowledge_dir: Path | None = None
+    cpu_seconds: float | None = None
+    """Process CPU time of the whole run (training and evaluation; None: not recorded)."""
     protocol: dict[str, Any] = field(default_factory=dict)
     provenance: dict[str, Any] | None = None
     eval_train_layout: np.ndarray | None = None
@@ -308,6 +310,11 @@ def _summary_to_record(data: Any, source: str, path: Path, knowledge: Path | Non
         global_step=_get(data, "global_step", source, int),
         train_seconds=train_seconds,
         eval_seconds=eval_seconds,
+        cpu_seconds=(
+            None
+            if data.get("cpu_seconds") is None
+            else _number(data["cpu_seconds"], source, "cpu_seconds")
+        ),
         knowledge_dir=knowledge,
         protocol=run_protocol(data, config),
         provenance=data.get("provenance") if isinstance(data.get("provenance"), dict) else None,

@@ -288,6 +288,7 @@ class _RunNumbers:
     forgetting: float
     forward: float
     wall: float
+    cpu: float
     speed: float
     cw_performance: float
     cw_forgetting: float
@@ -323,6 +324,7 @@ def _run_numbers(run: RunRecord, loop: int = 0) -> _RunNumbers:
         forgetting=float(mean_forgetting(matrix)) if square else math.nan,
         forward=float(mean_forward_transfer(matrix)) if square else math.nan,
         wall=run.train_seconds + run.eval_seconds,
+        cpu=math.nan if run.cpu_seconds is None else run.cpu_seconds,
         speed=run.global_step / run.train_seconds if run.train_seconds > 0 else math.nan,
         cw_performance=performance,
         cw_forgetting=cw_forgot,
@@ -356,6 +358,7 @@ def comparison_table(groups: Sequence[RunGroup]) -> Table:
         "performance (CW) [95% CI]",
         "forgetting (CW) [95% CI]",
         "wall time (s)",
+        "CPU time (s)",
         "env steps/s",
     ]
     rows = []
@@ -386,6 +389,7 @@ def comparison_table(groups: Sequence[RunGroup]) -> Table:
                 fmt_ci(column("cw_performance")),
                 fmt_ci(column("cw_forgetting")),
                 fmt_summary(column("wall"), digits=0),
+                fmt_summary(column("cpu"), digits=0),
                 fmt_summary(column("speed"), digits=0),
             ]
         )
@@ -397,7 +401,9 @@ def comparison_table(groups: Sequence[RunGroup]) -> Table:
         f"averaging the last {CW_WINDOW} evaluations of the stream and of each task's own "
         "window (NA for multi-task or repeated streams). Intervals of forgetting and the CW "
         "numbers: percentile bootstrap of the mean over seeds. Forward transfer, wall time "
-        "(training + evaluation) and env steps/s (env steps / training time): mean ± sample "
+        "(training + evaluation), CPU time (the process's, training + evaluation; it does not "
+        "grow when the run shares the machine, NA where not recorded) and env steps/s (env "
+        "steps / training time): mean ± sample "
         "standard deviation over seeds. 'episodes per task': evaluation episodes behind each "
         "task's success rate at one evaluation. With three seeds an interval is wide: read "
         "overlapping intervals as 'not separated'."
