@@ -73,15 +73,18 @@ def test_the_ablation_recipe_is_a_variants_axis_beside_mains_legion():
     exp = get_experiment("ablations")
     spec = exp.spec("cpu")
     trials = spec.trials(Path("runs"))
-    assert len(trials) == len(ABLATIONS) * 3 and "full" not in ABLATIONS
+    # the full method is main's LEGION: the ablations' own sweep runs the others
+    assert list(ABLATIONS)[0] == "full" and len(trials) == (len(ABLATIONS) - 1) * 3
+    assert len(exp.full_spec("cpu").trials(Path("runs"))) == len(ABLATIONS) * 3
     first = trials[0]
     assert first.name == "variant-no-knowledge-space_seed-0"
     assert first.overrides() == ["legion.knowledge_space=false", "seed=0"]
     ((lender, only),) = exp.borrowed("cpu")
-    assert lender.experiment == "main" and lender.variants == {"legion": "full"}
+    assert lender.experiment == "main" and lender.cells == {"legion": {"variant": "full"}}
     assert only == {"agent": {"legion"}, "seed": {"0", "1", "2"}}
     assert exp.borrowed("cpu", {"variant": {"hard-assignment"}}) == []
     assert exp.own_only({"variant": {"full"}}) is None
+    assert exp.own_only({"variant": {"full", "no-language"}}) == {"variant": {"no-language"}}
     hard = [t for t in trials if dict(t.settings)["variant"] == "hard-assignment"][0]
     assert hard.overrides() == ["legion.assignment=hard", "seed=0"]
     with pytest.raises(LegionError, match="variants' axis"):
@@ -93,25 +96,30 @@ def test_the_ablation_recipe_is_a_variants_axis_beside_mains_legion():
 @pytest.mark.parametrize("scale", SCALES)
 @pytest.mark.parametrize("name", [n for n, e in EXPERIMENTS.items() if e.borrows])
 def test_a_borrowed_cell_trains_exactly_as_the_borrower_would_have_run_it(name, scale):
-    """A variant taken from another experiment's sweep has the same training configuration
-    as the borrower's own trial of it would have (up to what a run only observes), on seeds
-    the lender runs."""
+    """The cells an experiment leaves out of its own sweep are exactly those it borrows, and
+    each has the training configuration of the lender's trial of the same seed (up to what a
+    run only observes)."""
     exp = get_experiment(name)
-    spec = exp.spec(scale)
+    own = {t.name for t in exp.spec(scale).trials(Path("."))}
+    full = exp.full_spec(scale)
+    left_out = [t for t in full.trials(Path(".")) if t.name not in own]
+    lent = {}
     for b, only in exp.borrowed(scale):
         lender = get_experiment(b.experiment).spec(scale)
-        cells = select(lender.trials(Path(".")), only)
-        assert only["seed"] <= set(get_experiment(b.experiment).seeds(scale))
-        assert len(cells) == len(b.variants) * len(exp.seeds(scale))
-        for cell in cells:
+        for cell in select(lender.trials(Path(".")), only):
             settings = dict(cell.settings)
-            lent = resolve_config(lender.preset, lender.overrides + cell.overrides())
-            mine = resolve_config(
-                spec.preset,
-                spec.overrides + [f"{b.key}={settings[b.key]}", f"seed={settings['seed']}"],
+            mine = {**b.cells[settings[b.key]], "seed": settings["seed"]}
+            lent[tuple(sorted(mine.items()))] = resolve_config(
+                lender.preset, lender.overrides + cell.overrides()
             )
-            assert training_settings(lent) == training_settings(mine), cell.name
-    # and what is observing only does differ, so the comparison is not vacuous
+    assert len(lent) == len(left_out) > 0
+    for trial in left_out:
+        shown = dict(trial.settings) | dict(trial.labels)
+        key = tuple(sorted(shown.items()))
+        assert key in lent, trial.name
+        mine = resolve_config(full.preset, full.overrides + trial.overrides())
+        assert training_settings(mine) == training_settings(lent[key]), trial.name
+    # what a run only observes does differ, so the comparison is not vacuous
     plain, observed = (resolve_config("cpu", o) for o in ([], ["diagnostics=true"]))
     assert training_settings(plain) == training_settings(observed) and plain != observed
     assert training_settings(plain) != training_settings(resolve_config("cpu", ["seed=9"]))

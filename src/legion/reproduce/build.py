@@ -100,7 +100,7 @@ def collect(experiment: Experiment, scale: str, results: Path) -> list[Entry]:
         for e in load_entries(lender):
             value, seed = e.settings.get(b.key), e.settings.get("seed")
             if value in only[b.key] and seed in only["seed"]:
-                settings = {"variant": b.variants[value], "seed": seed, "from": b.experiment}
+                settings = {**b.cells[value], "seed": seed, "from": b.experiment}
                 borrowed.append(Entry(settings, e.summary, e.extras, e.path))
     return borrowed + load_entries(results)
 
@@ -153,9 +153,9 @@ def build(
     report = make_report(load_runs([Path(e.path) for e in entries]), options)
     spec = experiment.spec(scale)
     lent = [
-        f"{b.experiment}'s trials of the same seeds "
-        f"({', '.join(f'{k} as {v}' if k != v else k for k, v in b.variants.items())}): the "
-        "same training configuration, so they run once"
+        f"{b.experiment}'s trials of the same seeds as its "
+        + ", ".join("/".join(v for v in cell.values()) for cell in b.cells.values())
+        + " (the same training configuration, so they run once)"
         for b in experiment.borrows
     ]
     report.sections.insert(

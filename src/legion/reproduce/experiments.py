@@ -98,16 +98,30 @@ HEADLINE_HEADER = ["experiment", "quantity", "paper", "ours (95 % CI)", "verdict
 
 @dataclass(frozen=True)
 class Borrow:
-    """Variants of an experiment that are trials of another experiment's sweep: the same
-    training configuration on the same seeds (up to :data:`legion.train.config.OBSERVING`),
-    so they run once, in the lender's sweep, and both experiments' tables read them."""
+    """Cells of an experiment's grid that are trials of another experiment's sweep: the same
+    training configuration on the same seeds (up to :data:`legion.train.config.OBSERVING`;
+    tested for every cell at both scales), so they run once, in the lender's sweep, and both
+    experiments' tables read them. The borrower's own sweep leaves them out."""
 
     experiment: str
     """The lender (an entry of :data:`EXPERIMENTS`)."""
     key: str
     """The lender's grid key whose values name the borrowed cells (e.g. ``agent``)."""
-    variants: dict[str, str]
-    """The lender's value of :attr:`key` -> the borrower's variant it stands for."""
+    cells: dict[str, dict[str, str]]
+    """The lender's value of :attr:`key` -> the borrower's settings of the cell it stands for
+    (the seed aside)."""
+    replaces: tuple[tuple[str, str], ...]
+    """The borrower's grid values (``variant`` names included) whose cells these are: its
+    own sweep runs its grid without them."""
+
+    def matching(self, only: dict[str, set[str]]) -> set[str]:
+        """The lender's values whose cells ``only`` selects (a key a cell has no setting of
+        does not restrict it)."""
+        return {
+            v
+            for v, cell in self.cells.items()
+            if all(cell[k] in vs for k, vs in only.items() if k in cell)
+        }
 
 
 @dataclass(frozen=True)
@@ -134,16 +148,31 @@ class Experiment:
     """Figures of the experiment's own, beside its tables."""
 
     def spec(self, scale: str) -> SweepSpec:
+        """The sweep this experiment runs at ``scale``: its grid without the cells it
+        borrows (:attr:`borrows`)."""
+        return self.full_spec(scale, own=True)
+
+    def full_spec(self, scale: str, own: bool = False) -> SweepSpec:
+        """The experiment's whole grid at ``scale``, borrowed cells included (``own``: not)."""
         if scale not in self.grids:
             raise LegionError(f"{self.name} has no {scale!r} scale; scales: {sorted(self.grids)}")
         g = self.grids[scale]
+        drop = {kv for b in self.borrows for kv in b.replaces} if own else set()
+
+        def values(key: str, v: Any) -> Any:
+            if isinstance(v, dict):
+                return {n: x for n, x in v.items() if (key, str(n)) not in drop}
+            return [x for x in v if (key, str(x)) not in drop]
+
         return SweepSpec(
             name=f"{self.name}-{scale}",
             preset=g["preset"],
-            grid={k: dict(v) if isinstance(v, dict) else list(v) for k, v in g["grid"].items()},
+            grid={k: values(k, v) for k, v in g["grid"].items()},
             overrides=list(g.get("overrides", [])),
             threads=1,
-            variants={k: list(v) for k, v in g.get("variants", {}).items()},
+            variants={
+                k: list(v) for k, v in g.get("variants", {}).items() if ("variant", k) not in drop
+            },
         )
 
     def seeds(self, scale: str) -> list[str]:
@@ -154,25 +183,27 @@ class Experiment:
         self, scale: str, only: dict[str, set[str]] | None = None
     ) -> list[tuple[Borrow, dict[str, set[str]]]]:
         """Each lender and the ``--only`` selection of its sweep that holds this experiment's
-        borrowed cells at ``scale``, narrowed by this experiment's own ``only`` (its
-        ``variant`` and ``seed`` keys)."""
+        borrowed cells at ``scale``, narrowed by this experiment's own ``only``."""
         only = only or {}
         out = []
         for b in self.borrows:
-            values = {v for v, mine in b.variants.items() if mine in only.get("variant", {mine})}
+            values = b.matching({k: v for k, v in only.items() if k != "seed"})
             seeds = set(self.seeds(scale)) & only.get("seed", set(self.seeds(scale)))
             if values and seeds:
                 out.append((b, {b.key: values, "seed": seeds}))
         return out
 
     def own_only(self, only: dict[str, set[str]]) -> dict[str, set[str]] | None:
-        """``only`` for this experiment's own sweep: without the variants it borrows; None
-        where ``only`` selects borrowed variants alone."""
-        if "variant" not in only:
-            return only
-        lent = {v for b in self.borrows for v in b.variants.values()}
-        mine = only["variant"] - lent
-        return {**only, "variant": mine} if mine else None
+        """``only`` for this experiment's own sweep: without the values only its borrowed
+        cells have; None where ``only`` selects borrowed cells alone."""
+        lent = {kv for b in self.borrows for kv in b.replaces}
+        out = {}
+        for key, values in only.items():
+            kept = {v for v in values if (key, v) not in lent}
+            if not kept:
+                return None
+            out[key] = kept
+        return out
 
 
 # ---------------------------------------------------------------------- shared pieces
@@ -476,9 +507,10 @@ def _loop_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
 
 # ---------------------------------------------------------------------- ablations
 
-#: The ablations, each LEGION with one part off; the full method ("full") is ``main``'s LEGION
-#: on the same seeds (:class:`Borrow`).
+#: The ablations, each LEGION with one part off, beside the full method ("full": ``main``'s
+#: LEGION on the same seeds, :class:`Borrow`).
 ABLATIONS = {
+    "full": [],
     "no-knowledge-space": ["legion.knowledge_space=false"],
     "no-language": ["legion.language=false"],
     "no-generative-modules": ["legion.language_decoder=false", "legion.dynamics_decoder=false"],
@@ -527,10 +559,11 @@ def _ablation_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
 
 # ---------------------------------------------------------------------- remedies
 
-#: LEGION's remedies for forgetting, each on top of the paper's method; every run measures
-#: its diagnostics. The paper's LEGION and the baselines it must beat are ``main``'s runs of
-#: the same seeds (:data:`REMEDY_REFERENCES`).
+#: LEGION's remedies for forgetting, each on top of the paper's method, beside the paper's
+#: LEGION and the baselines it must beat (:data:`REMEDY_REFERENCES`: ``main``'s runs of the
+#: same seeds, :class:`Borrow`); every run measures its diagnostics.
 REMEDIES = {
+    "legion": ["agent=legion"],
     "legion+clone": ["agent=legion", "legion.clone_weight=1.0"],
     "legion+clone-task": ["agent=legion", "legion.clone_weight=1.0", "legion.clone_index=task"],
     "legion+clone+critic": [
@@ -540,6 +573,9 @@ REMEDIES = {
     ],
     "legion+heads": ["agent=legion", "legion.heads=8"],
     "legion+balanced": ["agent=legion", "replay.policy=balanced"],
+    "packnet": ["agent=packnet"],
+    "perfect-memory": ["agent=perfect-memory"],
+    "finetune": ["agent=finetune"],
 }
 REMEDY_REFERENCES = ("legion", "packnet", "perfect-memory", "finetune")
 
@@ -779,6 +815,14 @@ EXPERIMENTS: dict[str, Experiment] = {
             _orders_tables,
             _orders_headline,
             claim="P(T) 0.82 / 0.57 / 0.71",
+            borrows=(
+                Borrow(
+                    "main",
+                    "agent",
+                    {a: {"agent": a, "stream": "easy-to-hard"} for a in ("legion", "finetune")},
+                    (("stream", "easy-to-hard"),),
+                ),
+            ),
         ),
         Experiment(
             "fewshot",
@@ -860,7 +904,9 @@ EXPERIMENTS: dict[str, Experiment] = {
             _ablation_headline,
             reference="legion",
             claim="each ablation less stable (curves)",
-            borrows=(Borrow("main", "agent", {"legion": "full"}),),
+            borrows=(
+                Borrow("main", "agent", {"legion": {"variant": "full"}}, (("variant", "full"),)),
+            ),
         ),
         Experiment(
             "remedies",
@@ -886,7 +932,14 @@ EXPERIMENTS: dict[str, Experiment] = {
             reference="legion",
             figures=_mechanism_figures(variant_of),
             claim="forgetting 0.00",
-            borrows=(Borrow("main", "agent", {a: a for a in REMEDY_REFERENCES}),),
+            borrows=(
+                Borrow(
+                    "main",
+                    "agent",
+                    {a: {"variant": a} for a in REMEDY_REFERENCES},
+                    tuple(("variant", a) for a in REMEDY_REFERENCES),
+                ),
+            ),
         ),
         Experiment(
             "multitask",
