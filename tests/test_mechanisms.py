@@ -28,6 +28,7 @@ def diag_rows(success_of_age, value_error_of_age=lambda age: 0.0, stream=STREAM)
                     "trained_task": trained,
                     "task": task,
                     "success": success_of_age(age),
+                    "realised_return": -200.0,
                     "value_error": value_error_of_age(age),
                     "action_drift": 0.1 * age,
                     "cos_actor": "" if age == 0 else -0.1,
@@ -64,6 +65,9 @@ def test_per_seed_means_come_before_the_interval_over_seeds():
     assert rows["2"][2] == "2" and rows["2"][3].startswith("0.25 [")
     assert rows["0"][-1] == "NA" and rows["1"][-1] == "0.20"  # the same in both seeds
     assert mechanism_table({"x": [Entry({"seed": "0"}, {})]}) is None
+    # the value error also as a share of the realised return's size
+    over = Entry({"seed": "0"}, {}, {"diagnostics": diag_rows(lambda a: 1.0, lambda a: 10.0 * a)})
+    assert per_seed([over], 2, "relative_value_error") == [0.1]
 
 
 def probe_rows(own, other):

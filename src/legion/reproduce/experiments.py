@@ -306,8 +306,9 @@ def _mechanism_figures(key: Callable[[Entry], str]) -> Callable[[list[Entry]], l
             return []
         caption = (
             "Every seen task at every task end, by the task ends since it was trained: "
-            "held-out success, the critic's value error, the action drift and the critics' "
-            "gradient cosine with the current task; mean over seeds, 95 % bootstrap band."
+            "held-out success, the critic's value error as a share of the realised return, "
+            "the action drift and the critics' gradient cosine with the current task; mean "
+            "over seeds, 95 % bootstrap band."
         )
         return [FigureItem("mechanisms.png", "Why old tasks are lost", caption, png)]
 

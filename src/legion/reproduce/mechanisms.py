@@ -38,6 +38,7 @@ if TYPE_CHECKING:
 QUANTITIES = (
     ("success", "success"),
     ("value_error", "value error"),
+    ("relative_value_error", "value error / return"),
     ("action_drift", "action drift"),
     ("cos_actor", "cos actor"),
     ("cos_critic", "cos critic"),
@@ -56,8 +57,17 @@ def with_age(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
         last = max((u for u, t in trained.items() if t == task and u <= v), default=None)
         if last is None:
             continue  # a task never trained yet is not "old"
-        out.append({**r, "age": v - last})
+        out.append({**r, "age": v - last, "relative_value_error": _relative(r)})
     return out
+
+
+def _relative(row: dict[str, Any]) -> float:
+    """The value error as a share of the realised return (returns differ between tasks)."""
+    try:
+        error, realised = float(row["value_error"]), float(row["realised_return"])
+    except (KeyError, TypeError, ValueError):
+        return math.nan
+    return error / abs(realised) if realised else math.nan
 
 
 def _finite(values: Iterable[Any]) -> list[float]:
@@ -115,10 +125,11 @@ def mechanism_table(groups: dict[str, list[Entry]]) -> Table | None:
         "Every seen task at every task end (diagnostics.csv, legion.train.diagnostics), by the "
         "task ends since the task was trained (age 0: the task just trained). Value error: "
         "the return the critic implies minus the realised discounted return from the same "
-        "start states (> 0: overestimation); action drift: mean absolute difference per "
-        "action dimension to the task's own end; cos: the cosine between the current task's "
-        "and the old task's gradients (actor, critics; < 0: interference). Mean within a "
-        "seed, then mean and 95 % bootstrap interval over seeds."
+        "start states (> 0: overestimation), also as a share of the realised return; action "
+        "drift: mean absolute difference per action dimension to the task's own end; cos: "
+        "the cosine between the current task's and the old task's gradients (actor, "
+        "critics; < 0: interference). Mean within a seed, then mean and 95 % bootstrap "
+        "interval over seeds."
     )
     header = ["method", "age", "seeds", *(h for _, h in QUANTITIES)]
     return Table("Why old tasks are lost: the diagnostics by age", header, rows, note)
@@ -175,14 +186,14 @@ def probe_table(groups: dict[str, list[Entry]]) -> Table | None:
 
 
 def mechanism_figure(groups: dict[str, list[Entry]]) -> bytes | None:
-    """Success, value error, action drift and the critics' gradient cosine against age, one
-    line per method (mean over seeds with its 95 % interval as a band)."""
+    """Success, relative value error, action drift and the critics' gradient cosine against
+    age, one line per method (mean over seeds with its 95 % interval as a band)."""
     from legion.report.plots import _colours, _figure, _png
 
     found = ages(groups)
     if not found:
         return None
-    panels = [q for q in QUANTITIES if q[0] != "cos_actor"]
+    panels = [q for q in QUANTITIES if q[0] not in ("cos_actor", "value_error")]
     fig = _figure(10, 6.5)
     axes = fig.subplots(2, 2).ravel()
     colours = _colours(len(groups))
@@ -204,7 +215,7 @@ def mechanism_figure(groups: dict[str, list[Entry]]) -> bytes | None:
         ax.set_title(heading)
         ax.set_xlabel("task ends since the task was trained")
         ax.set_xticks(found)
-        if column.startswith("cos") or column == "value_error":
+        if column.startswith("cos") or column.endswith("value_error"):
             ax.axhline(0.0, color="grey", linewidth=0.8)
     axes[0].legend(fontsize=8)
     return _png(fig)
