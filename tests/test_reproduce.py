@@ -312,3 +312,25 @@ def test_the_committed_results_page_opens_with_the_overview_of_the_committed_hea
     text = (root / "docs" / "results.md").read_text()
     block = text.split(START, 1)[1].split(END, 1)[0]
     assert block == "\n\n" + overview_table(root / "docs" / "results") + "\n"
+
+
+REPO = Path(__file__).resolve().parents[1]
+COMMITTED_RECIPES = sorted(
+    p.name for p in (REPO / "results" / "reproduce").glob("*-*") if (p / "index.json").is_file()
+)
+
+
+@pytest.mark.parametrize("folder", COMMITTED_RECIPES)
+def test_each_committed_report_is_rebuilt_byte_for_byte_from_the_committed_summaries(
+    folder, tmp_path, monkeypatch
+):
+    """What `legion reproduce NAME --build-only` writes from results/reproduce/NAME-SCALE is
+    the committed docs/results/NAME[-paper] (its Markdown and headline), without training."""
+    name, scale = folder.rsplit("-", 1)
+    exp = get_experiment(name)
+    docs = REPO / "docs" / "results" / (name if scale == "cpu" else f"{name}-paper")
+    monkeypatch.chdir(REPO)  # the report names its summaries relative to the repository
+    command = f"legion reproduce {name} --scale {scale} --build-only"
+    written = build(exp, scale, Path("results/reproduce") / folder, tmp_path / "out", command)
+    assert Path(written["markdown"]).read_bytes() == (docs / "report.md").read_bytes()
+    assert Path(written["headline"]).read_bytes() == (docs / "headline.json").read_bytes()
