@@ -123,6 +123,27 @@ def assert_same_curves(run: Path, reference: Path) -> None:
     assert training_rows(run) == training_rows(reference)
 
 
+class Crash(Exception):
+    """A crash injected into a run (:func:`crash_after_checkpoint`)."""
+
+
+def crash_after_checkpoint(monkeypatch, step: int):
+    """Make every ``Learner`` raise :class:`Crash` right after writing its checkpoint at
+    ``step`` (the checkpoint intact, as when a job dies); returns a function that undoes it."""
+    from legion.train.lifelong import Learner
+
+    checkpoint = Learner.checkpoint
+
+    def crash(self):
+        path = checkpoint(self)
+        if self.pos.global_step == step:
+            raise Crash
+        return path
+
+    monkeypatch.setattr(Learner, "checkpoint", crash)
+    return lambda: monkeypatch.setattr(Learner, "checkpoint", checkpoint)
+
+
 def signal_after_checkpoint(
     args: list[str], out: Path, checkpoint: str, sig: int, timeout: float = 180
 ) -> tuple[int, str]:

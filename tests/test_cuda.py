@@ -7,15 +7,11 @@ import torch
 import runtools
 from legion.train.config import resolve_config
 from legion.train.lifelong import Learner
-from runtools import read_csv
+from runtools import Crash, crash_after_checkpoint, read_csv
 
 pytestmark = pytest.mark.cuda
 
 TINY = [*runtools.TINY, "eval_layouts=1", "device=cuda"]
-
-
-class Crash(Exception):
-    pass
 
 
 def test_a_cuda_run_resumes_exactly(tmp_path, monkeypatch):
@@ -23,18 +19,10 @@ def test_a_cuda_run_resumes_exactly(tmp_path, monkeypatch):
     curves as a run never stopped (the CUDA generator is in the checkpoint)."""
     ref = Learner(resolve_config("smoke", TINY), tmp_path / "ref")
     ref.train()
-    checkpoint = Learner.checkpoint
-
-    def crash_after_600(self):
-        path = checkpoint(self)
-        if self.pos.global_step == 600:
-            raise Crash
-        return path
-
-    monkeypatch.setattr(Learner, "checkpoint", crash_after_600)
+    undo = crash_after_checkpoint(monkeypatch, 600)
     with pytest.raises(Crash):
         Learner(resolve_config("smoke", TINY), tmp_path / "run").train()
-    monkeypatch.setattr(Learner, "checkpoint", checkpoint)
+    undo()
     Learner(resolve_config("smoke", TINY), tmp_path / "run", resume=True).train()
     for name in ("eval.csv", "train.csv", "episodes.csv"):
         assert read_csv(tmp_path / "run" / name) == read_csv(tmp_path / "ref" / name), name

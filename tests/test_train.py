@@ -17,6 +17,8 @@ from legion.train.config import resolve_config
 from legion.train.lifelong import Learner, NonFiniteError, TrainingStopped, make_learner
 from runtools import (
     TINY,
+    Crash,
+    crash_after_checkpoint,
     kill_after_checkpoint,
     legion,
     read_csv,
@@ -155,23 +157,11 @@ def test_nan_loss_stops_the_run_naming_step_task_and_tensor(tmp_path, monkeypatc
     assert latest == "step-000000000600"
 
 
-class Crash(Exception):
-    pass
-
-
 @pytest.mark.slow  # about 20 s
 def test_training_time_excludes_evaluation_and_survives_a_mid_task_resume(tmp_path, monkeypatch):
     out = tmp_path / "r"
     learner = Learner(tiny(), out)
-    checkpoint = Learner.checkpoint
-
-    def crash_after_300(self):
-        path = checkpoint(self)
-        if self.pos.global_step == 300:  # mid-way through the first task
-            raise Crash
-        return path
-
-    monkeypatch.setattr(Learner, "checkpoint", crash_after_300)
+    undo = crash_after_checkpoint(monkeypatch, 300)  # mid-way through the first task
     t0 = time.perf_counter()
     with pytest.raises(Crash):
         learner.train()
@@ -181,7 +171,7 @@ def test_training_time_excludes_evaluation_and_survives_a_mid_task_resume(tmp_pa
     assert state["train_seconds"] > 0
     assert state["eval_seconds"] > 0
     assert state["train_seconds"] + state["eval_seconds"] <= before
-    monkeypatch.setattr(Learner, "checkpoint", checkpoint)
+    undo()
     resumed = Learner(tiny(), out, resume=True)
     t0 = time.perf_counter()
     summary = resumed.train()

@@ -124,27 +124,15 @@ def test_a_run_gathering_on_the_device_trains_and_resumes_as_the_host_path(tmp_p
     CPU "device": the host path's curves, also when it crashes after a checkpoint and resumes
     (the mirror is copied again from the reloaded buffer)."""
     import runtools
-    from runtools import assert_same_curves
+    from runtools import Crash, assert_same_curves, crash_after_checkpoint
 
     tiny = [*runtools.TINY, "eval_layouts=1"]
     Learner(resolve_config("smoke", tiny), tmp_path / "host").train()
-
-    class Crash(Exception):
-        pass
-
-    checkpoint = Learner.checkpoint
-
-    def crash_after_300(self):
-        path = checkpoint(self)
-        if self.pos.global_step == 300:
-            raise Crash
-        return path
-
     device = [*tiny, "replay.gather=device"]
-    monkeypatch.setattr(Learner, "checkpoint", crash_after_300)
+    undo = crash_after_checkpoint(monkeypatch, 300)
     with pytest.raises(Crash):
         Learner(resolve_config("smoke", device), tmp_path / "device").train()
-    monkeypatch.setattr(Learner, "checkpoint", checkpoint)
+    undo()
     resumed = Learner(resolve_config("smoke", device), tmp_path / "device", resume=True)
     assert resumed.device_replay is not None
     resumed.train()
