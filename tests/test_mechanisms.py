@@ -128,6 +128,7 @@ def test_main_gathers_the_records_and_builds_the_mechanism_tables_and_figure(tmp
                     "trial": name,
                     "settings": {"agent": agent, "seed": str(seed)},
                     "summary": f"{name}.json",
+                    "records": {kind: f"{name}.{kind}.csv" for kind in records},
                 }
             )
     (out / "index.json").write_text(json.dumps({"sweep": "main-cpu", "trials": trials}))

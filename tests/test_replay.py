@@ -704,6 +704,15 @@ def test_batches_gathered_on_the_device_are_the_host_paths_through_eviction_and_
                 for f in ("obs", "action", "reward", "next_obs", "terminal", "task"):
                     assert np.array_equal(getattr(got, f).numpy(), getattr(want, f)), f
     assert device.rows <= max(mirrored.high_water, 1024)
+    # rows written and not yet copied, then cleared (as a method that empties the buffer at
+    # a task switch does), then refilled
+    for b in (host, mirrored):
+        fill_batch(b, np.arange(n, n + 400), 4)
+        b.clear()
+        fill(b, np.arange(n + 400, n + 420), 5)
+    for _ in range(3):
+        want, got = host.sample(16), device.sample()
+        assert np.array_equal(got.reward.numpy(), want.reward)
     assert np.array_equal(host.data_ratio()[1], mirrored.data_ratio()[1])
     # a reloaded buffer is copied again as a whole
     mirrored.save(tmp_path / "buf")

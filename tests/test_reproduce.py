@@ -149,6 +149,14 @@ def test_borrowed_trials_are_read_from_the_lenders_results_as_the_borrowers_vari
     assert by_name["legion+clone"][1] == "2" and by_name["legion+clone"][3] == "inside the noise"
     written = build(exp, "cpu", own, tmp_path / "docs", "legion reproduce remedies --build-only")
     assert "main's trials of the same seeds" in Path(written["markdown"]).read_text()
+    # the borrowed cells alone (the borrower's own sweep not gathered yet)
+    alone = collect(exp, "cpu", tmp_path / "nothing-cpu")
+    assert [e.settings["variant"] for e in alone] == [n for n, _ in names[:6]]
+    # and the borrower alone: the report says what is missing
+    solo = tmp_path / "solo"
+    shutil.copytree(own, solo / "remedies-cpu")
+    written = build(exp, "cpu", solo / "remedies-cpu", solo / "docs", "x")
+    assert "Not gathered yet" in Path(written["markdown"]).read_text()
 
 
 def test_main_tables_are_the_means_and_paired_differences_of_the_summaries(tmp_path):

@@ -101,7 +101,7 @@ class DeviceReplay:
         slots = self.buffer.take_written()
         if slots.size == 0:
             return 0
-        self._grow(self.buffer.high_water)
+        self._grow(max(self.buffer.high_water, int(slots.max()) + 1))
         rows = self.buffer.rows(slots)
         index = self._send(slots)
         for f in fields(Batch):

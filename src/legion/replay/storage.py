@@ -306,6 +306,8 @@ class ReplayBuffer:
         self._task[: self._hw] = -1
         self._index.clear()
         self._hw = 0
+        if self._tracking:
+            self._written = []  # what was written before is no longer stored
         self._placement.clear()
         self._on_clear()
 

@@ -35,12 +35,21 @@ from legion.reproduce.experiments import (
 def read_index(results: Path) -> list[tuple[dict[str, Any], Path]]:
     """The finished trials of a gathered sweep: (grid settings, summary file) from
     ``index.json``."""
+    return [(settings, summary) for settings, summary, _ in _index_rows(results)]
+
+
+def _index_rows(results: Path) -> list[tuple[dict[str, Any], Path, dict[str, Path]]]:
+    """(grid settings, summary file, record files by kind) of every finished trial."""
     index_file = Path(results) / "index.json"
     if not index_file.is_file():
         raise LegionError(f"{results}: no index.json (gather a sweep into it first)")
     index = json.loads(index_file.read_text())
     return [
-        (dict(t["settings"]), Path(results) / t["summary"])
+        (
+            dict(t["settings"]),
+            Path(results) / t["summary"],
+            {k: Path(results) / v for k, v in (t.get("records") or {}).items()},
+        )
         for t in index["trials"]
         if t.get("summary")
     ]
@@ -66,19 +75,16 @@ def _number(text: str) -> Any:
 def load_entries(results: Path) -> list[Entry]:
     """The finished trials of a gathered sweep with their run summaries, and as their extras
     what was measured after training (``TRIAL.KIND.json`` beside ``TRIAL.json``) and the
-    run's records (``TRIAL.KIND.csv``, :data:`legion.sweep.run.RECORDS`)."""
-    from legion.sweep.run import RECORDS
-
+    run's records that the index names (``TRIAL.KIND.csv``, :data:`legion.sweep.run.RECORDS`)."""
     entries = []
-    for settings, f in read_index(results):
+    for settings, f, records in _index_rows(results):
         extras: dict[str, Any] = {
             kind: json.loads(g.read_text())
             for kind in AFTER_KINDS
             if (g := f.parent / f"{f.stem}.{kind}.json").is_file()
         }
-        for kind in RECORDS:
-            if (g := f.parent / f"{f.stem}.{kind}.csv").is_file():
-                extras[kind] = read_records(g)
+        for kind, g in records.items():
+            extras[kind] = read_records(g)
         entries.append(Entry(settings, json.loads(f.read_text()), extras, str(f)))
     return entries
 
@@ -89,9 +95,19 @@ def lender_results(results: Path, lender: str, scale: str) -> Path:
     return Path(results).parent / f"{lender}-{scale}"
 
 
+def missing_lenders(experiment: Experiment, scale: str, results: Path) -> list[Path]:
+    """The lenders' results folders beside ``results`` that hold no gathered sweep yet."""
+    return [
+        folder
+        for b, _ in experiment.borrowed(scale)
+        if not ((folder := lender_results(results, b.experiment, scale)) / "index.json").is_file()
+    ]
+
+
 def collect(experiment: Experiment, scale: str, results: Path) -> list[Entry]:
     """The experiment's entries: first those it borrows (:class:`Borrow`) from the lenders'
-    gathered summaries beside ``results``, relabelled as its variants, then its own."""
+    gathered summaries beside ``results``, relabelled as its cells, then its own (none where
+    ``results`` holds no gathered sweep; an own entry of a cell now borrowed is left out)."""
     borrowed = []
     for b, only in experiment.borrowed(scale):
         lender = lender_results(results, b.experiment, scale)
@@ -102,7 +118,10 @@ def collect(experiment: Experiment, scale: str, results: Path) -> list[Entry]:
             if value in only[b.key] and seed in only["seed"]:
                 settings = {**b.cells[value], "seed": seed, "from": b.experiment}
                 borrowed.append(Entry(settings, e.summary, e.extras, e.path))
-    return borrowed + load_entries(results)
+    replaced = {kv for b in experiment.borrows for kv in b.replaces}
+    own = load_entries(results) if (Path(results) / "index.json").is_file() else []
+    own = [e for e in own if not replaced & set(e.settings.items())]
+    return borrowed + own
 
 
 def measure_after(experiment: Experiment, scale: str, root: Path, log=print) -> list[Path]:
@@ -152,6 +171,11 @@ def build(
     )
     report = make_report(load_runs([Path(e.path) for e in entries]), options)
     spec = experiment.spec(scale)
+    missing = [
+        f"Not gathered yet: {folder} (run `legion reproduce {folder.name.rsplit('-', 1)[0]}`); "
+        "its cells are missing from the tables."
+        for folder in missing_lenders(experiment, scale, results)
+    ]
     lent = [
         f"{b.experiment}'s trials of the same seeds as its "
         + ", ".join("/".join(v for v in cell.values()) for cell in b.cells.values())
@@ -167,6 +191,7 @@ def build(
                 f"Measured: {len(entries)} finished trial(s) of the sweep {spec.name} (preset "
                 f"{spec.preset}){''.join(f'; with {t}' for t in lent)}; rebuilt with "
                 f"`{command}`.",
+                *missing,
                 *experiment.notes,
             ],
             tables=tables,

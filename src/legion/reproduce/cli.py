@@ -63,7 +63,7 @@ def _reproduce(args: argparse.Namespace) -> int:
             print(f"{e.name:<11} {e.title}: {e.paper}")
         return 0
     exp = get_experiment(args.name)
-    exp.spec(args.scale)  # a scale the experiment has
+    spec = exp.spec(args.scale)
     tag = f"{exp.name}-{args.scale}"
     root = Path(args.out or f"runs/reproduce/{tag}")
     results = Path(args.results or f"results/reproduce/{tag}")
@@ -90,6 +90,7 @@ def _reproduce(args: argparse.Namespace) -> int:
     ]
     own = exp.own_only(only)
     if own is not None:
+        select(spec.trials(root), own)  # an --only this sweep cannot take fails before any run
         parts.append((exp, root, results, own))
     if args.dry_run:
         for part, part_root, _, part_only in parts:
@@ -117,7 +118,8 @@ def _reproduce(args: argparse.Namespace) -> int:
             failed |= not all(c == 0 for c in outcome["codes"].values())
         if failed:
             print("some trials failed; the report is built from the finished ones")
-    if not (results / "index.json").is_file():
+    gathered = [results, *(lender_results(results, b.experiment, args.scale) for b in exp.borrows)]
+    if not any((g / "index.json").is_file() for g in gathered):
         raise LegionError(
             f"{results}: no gathered summaries; run `legion reproduce {exp.name}` first"
         )

@@ -14,7 +14,7 @@ from the entries' extras and sets them side by side in time:
   longer.
 * :func:`mechanism_table` / :func:`mechanism_figure` — by method and age, each quantity
   averaged within a seed, then its mean and 95 % bootstrap interval over seeds.
-* :func:`probe_table` — by method, an old task's success under its own latent against its
+* :func:`probe_table` — by method, a seen task's success under its own latent against its
   mean success under the other seen tasks' latents (paired within each seed): a network that
   ignores z scores both the same.
 """
@@ -86,36 +86,43 @@ def _ci(values: list[float]):
     return aggregate_seeds(np.asarray(values, dtype=float), n_bootstrap=REPS)
 
 
-def per_seed(entries: Sequence[Entry], age: int, column: str) -> list[float]:
-    """One value per seed: the mean of ``column`` over that run's rows of the given age."""
+def aged(entries: Iterable[Entry]) -> dict[int, list[dict[str, Any]]]:
+    """Each entry's diagnostics rows with their age (:func:`with_age`), by ``id(entry)``."""
+    return {id(e): with_age(e.extras.get("diagnostics", [])) for e in entries}
+
+
+def per_seed(
+    entries: Sequence[Entry],
+    age: int,
+    column: str,
+    rows: dict[int, list[dict[str, Any]]] | None = None,
+) -> list[float]:
+    """One value per seed: the mean of ``column`` over that run's rows of the given age
+    (``rows``: :func:`aged` of the entries, computed once by the caller)."""
+    rows = rows if rows is not None else aged(entries)
     out = []
     for e in entries:
-        rows = [r for r in with_age(e.extras.get("diagnostics", [])) if r["age"] == age]
-        values = _finite(r.get(column) for r in rows)
+        values = _finite(r.get(column) for r in rows[id(e)] if r["age"] == age)
         if values:
             out.append(float(np.mean(values)))
     return out
 
 
-def ages(groups: dict[str, list[Entry]]) -> list[int]:
-    found = {
-        r["age"]
-        for es in groups.values()
-        for e in es
-        for r in with_age(e.extras.get("diagnostics", []))
-    }
-    return sorted(found)
+def ages(rows: dict[int, list[dict[str, Any]]]) -> list[int]:
+    """The ages present in :func:`aged` rows."""
+    return sorted({r["age"] for run in rows.values() for r in run})
 
 
 def mechanism_table(groups: dict[str, list[Entry]]) -> Table | None:
     """By method and age: seeds, and each quantity's mean [95 % interval] over seeds."""
     rows = []
     for name, es in groups.items():
-        for age in ages({name: es}):
+        by_entry = aged(es)
+        for age in ages(by_entry):
             cells = []
             n = 0
             for column, _ in QUANTITIES:
-                values = per_seed(es, age, column)
+                values = per_seed(es, age, column, by_entry)
                 n = max(n, len(values))
                 cells.append(fmt_ci(_ci(values)) if values else "NA")
             rows.append([name, str(age), str(n), *cells])
@@ -190,7 +197,8 @@ def mechanism_figure(groups: dict[str, list[Entry]]) -> bytes | None:
     age, one line per method (mean over seeds with its 95 % interval as a band)."""
     from legion.report.plots import _colours, _figure, _png
 
-    found = ages(groups)
+    by_entry = aged(e for es in groups.values() for e in es)
+    found = ages(by_entry)
     if not found:
         return None
     panels = [q for q in QUANTITIES if q[0] not in ("cos_actor", "value_error")]
@@ -201,7 +209,7 @@ def mechanism_figure(groups: dict[str, list[Entry]]) -> bytes | None:
         for colour, (name, es) in zip(colours, groups.items()):
             xs, mean, low, high = [], [], [], []
             for age in found:
-                values = per_seed(es, age, column)
+                values = per_seed(es, age, column, by_entry)
                 if not values:
                     continue
                 est = _ci(values)
