@@ -342,3 +342,39 @@ def test_each_committed_report_is_rebuilt_byte_for_byte_from_the_committed_summa
     written = build(exp, scale, Path("results/reproduce") / folder, tmp_path / "out", command)
     assert Path(written["markdown"]).read_bytes() == (docs / "report.md").read_bytes()
     assert Path(written["headline"]).read_bytes() == (docs / "headline.json").read_bytes()
+
+
+def test_gather_builds_from_a_sweep_in_progress_and_runs_nothing(tmp_path):
+    """`--gather` copies what has finished in the sweep folder (and its lender's) into the
+    results folder and builds from it; an unfinished trial is listed as such, not started."""
+    import yaml
+
+    sweeps = tmp_path / "runs"
+    for name, trial, source in (
+        ("main", "agent-legion_seed-0", "legion-seed0"),
+        ("remedies", "variant-legion-clone_seed-0", "legion-seed1"),
+    ):
+        root = sweeps / f"{name}-cpu"
+        spec = get_experiment(name).spec("cpu")
+        (root / "trials" / trial).mkdir(parents=True)
+        (root / "spec.yaml").write_text(yaml.safe_dump(spec.to_dict(), sort_keys=False))
+        summary = json.loads((COMMITTED / f"{source}.json").read_text())
+        if name == "remedies":
+            summary["config"]["config"]["legion"]["clone_weight"] = 1.0
+        (root / "trials" / trial / "summary.json").write_text(json.dumps(summary))
+    (sweeps / "main-cpu" / "trials" / "agent-finetune_seed-0").mkdir()  # under way
+    results = tmp_path / "results" / "remedies-cpu"
+    out = legion(
+        "reproduce", "remedies", "--gather", "--out", str(sweeps / "remedies-cpu"),
+        "--results", str(results), "--docs", str(tmp_path / "docs"),
+    ).stdout  # fmt: skip
+    assert (
+        "gathered" in out
+        and not (sweeps / "main-cpu" / "trials" / "agent-finetune_seed-0" / "config.json").exists()
+    )
+    index = json.loads((tmp_path / "results" / "main-cpu" / "index.json").read_text())
+    states = {t["trial"]: t["state"] for t in index["trials"]}
+    assert states["agent-legion_seed-0"] == "done" and states["agent-finetune_seed-0"] != "done"
+    assert (results / "variant-legion-clone_seed-0.json").is_file()
+    text = (tmp_path / "docs" / "report.md").read_text()
+    assert "legion+clone" in text and "main's trials of the same seeds" in text

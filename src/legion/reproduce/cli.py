@@ -1,4 +1,4 @@
-"""``legion reproduce NAME [--scale cpu|paper] [--plan | --dry-run | --build-only]``."""
+"""``legion reproduce NAME [--scale cpu|paper] [--plan | --dry-run | --build-only | --gather]``."""
 
 from __future__ import annotations
 
@@ -32,6 +32,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plan", action="store_true", help="print every trial's cost, run nothing")
     p.add_argument("--dry-run", action="store_true", help="print the trials' commands")
     p.add_argument("--build-only", action="store_true", help="only rebuild the report")
+    p.add_argument(
+        "--gather",
+        action="store_true",
+        help="run nothing: gather the trials of the sweep folder (and of the sweeps it shares "
+        "cells with) that have finished so far into the results folder, then build the report",
+    )
     p.add_argument("--out", help="the sweep folder (default runs/reproduce/NAME-SCALE)")
     p.add_argument("--results", help="the summaries' folder (default results/reproduce/NAME-SCALE)")
     p.add_argument("--docs", help="the report's folder (default docs/results/NAME[-paper])")
@@ -98,7 +104,16 @@ def _reproduce(args: argparse.Namespace) -> int:
             for trial in select(part_spec.trials(part_root), part_only):
                 print(" ".join(["legion", *trial_argv(part_spec, trial)[3:]]))
         return 0
-    if not args.build_only:
+    if args.gather:
+        from legion.sweep.run import gather
+
+        for part, part_root, part_results, _ in parts:
+            part_spec = part.spec(args.scale)
+            if (part_root / "spec.yaml").is_file():
+                gather(part_spec, part_root, part_spec.trials(part_root))
+                copy_results(part_root / "results", part_results)
+                print(f"gathered {part_root} into {part_results}")
+    elif not args.build_only:
         live = LiveLog()
         failed = False
         for part, part_root, part_results, part_only in parts:
