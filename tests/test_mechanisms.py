@@ -65,9 +65,15 @@ def test_per_seed_means_come_before_the_interval_over_seeds():
     assert rows["2"][2] == "2" and rows["2"][3].startswith("0.25 [")
     assert rows["0"][-1] == "NA" and rows["1"][-1] == "0.20"  # the same in both seeds
     assert mechanism_table({"x": [Entry({"seed": "0"}, {})]}) is None
-    # the value error also as a share of the realised return's size
+    # the value error also as a share of the size of the task's return at its own end
     over = Entry({"seed": "0"}, {}, {"diagnostics": diag_rows(lambda a: 1.0, lambda a: 10.0 * a)})
     assert per_seed([over], 2, "relative_value_error") == [0.1]
+    rows = diag_rows(lambda a: 1.0, lambda a: 10.0 * a)
+    for r in rows:  # a forgotten task's own return falls; the scale stays its return at its end
+        r["realised_return"] = -200.0 if r["trained_task"] == r["task"] else -1.0
+    assert per_seed(
+        [Entry({"seed": "0"}, {}, {"diagnostics": rows})], 2, "relative_value_error"
+    ) == [0.1]
 
 
 def probe_rows(own, other):

@@ -169,7 +169,7 @@ def test_main_tables_are_the_means_and_paired_differences_of_the_summaries(tmp_p
     assert paired.rows[0][0] == "finetune" and paired.rows[0][1] == "3"
     (head, forget) = exp.headline(entries, "cpu")
     assert head.paper == "0.84" and head.verdict.startswith("not comparable")
-    assert forget.quantity == "LEGION forgetting"
+    assert forget.quantity == "LEGION forgetting" and head.ours.endswith(", 3 seeds")
 
 
 def test_the_verdict_at_the_paper_scale_asks_whether_the_paper_lies_in_the_interval():

@@ -231,6 +231,11 @@ def paired(a: list[Entry], b: list[Entry], value: Callable[[Entry], float]):
     return paired_difference([sa[s] for s in seeds], [sb[s] for s in seeds], reps=REPS), seeds
 
 
+def ours(estimate, seeds: int, digits: int = 2) -> str:
+    """A headline's measurement: mean [95 % interval] and how many seeds are behind it."""
+    return f"{fmt_ci(estimate, digits)}, {seeds} seed{'s' if seeds != 1 else ''}"
+
+
 def verdict(paper_value: float, estimate, scale: str) -> str:
     """reproduced (the paper's value inside our interval) / not reproduced, at the paper's
     scale; at the CPU scale the measurement is of another stream and budget."""
@@ -321,10 +326,11 @@ def _main_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
         return []
     final = ci([e.final for e in legion])
     forget = ci([e.loop_metric("mean_forgetting") for e in legion])
+    n = len(legion)
     return [
-        HeadlineRow("main", "LEGION P(T)", "0.84", fmt_ci(final), verdict(0.84, final, scale)),
+        HeadlineRow("main", "LEGION P(T)", "0.84", ours(final, n), verdict(0.84, final, scale)),
         HeadlineRow(
-            "main", "LEGION forgetting", "0.00", fmt_ci(forget), verdict(0.0, forget, scale)
+            "main", "LEGION forgetting", "0.00", ours(forget, n), verdict(0.0, forget, scale)
         ),
     ]
 
@@ -605,14 +611,14 @@ def _remedy_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
             "remedies",
             f"best variant ({best}) P(T)",
             "0.84",
-            fmt_ci(final),
+            ours(final, len(legion[best])),
             verdict(0.84, final, scale),
         ),
         HeadlineRow(
             "remedies",
             f"best variant ({best}) forgetting",
             "0.00",
-            fmt_ci(forget),
+            ours(forget, len(legion[best])),
             verdict(0.0, forget, scale),
         ),
     ]

@@ -38,7 +38,7 @@ if TYPE_CHECKING:
 QUANTITIES = (
     ("success", "success"),
     ("value_error", "value error"),
-    ("relative_value_error", "value error / return"),
+    ("relative_value_error", "value error / return at its end"),
     ("action_drift", "action drift"),
     ("cos_actor", "cos actor"),
     ("cos_critic", "cos critic"),
@@ -51,23 +51,32 @@ def with_age(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     measured task's latest visit up to the row's (``visit`` numbers the task ends;
     ``trained_task`` is the task of that visit)."""
     trained = {int(r["visit"]): str(r["trained_task"]) for r in rows}
+    # each task's realised return at the end of each of its visits: the scale of its return
+    # where it was last trained (a forgotten task's own return is near 0)
+    at_end = {
+        (int(r["visit"]), str(r["task"])): r.get("realised_return")
+        for r in rows
+        if trained.get(int(r["visit"])) == str(r["task"])
+    }
     out = []
     for r in rows:
         v, task = int(r["visit"]), str(r["task"])
         last = max((u for u, t in trained.items() if t == task and u <= v), default=None)
         if last is None:
             continue  # a task never trained yet is not "old"
-        out.append({**r, "age": v - last, "relative_value_error": _relative(r)})
+        relative = _relative(r.get("value_error"), at_end.get((last, task)))
+        out.append({**r, "age": v - last, "relative_value_error": relative})
     return out
 
 
-def _relative(row: dict[str, Any]) -> float:
-    """The value error as a share of the realised return (returns differ between tasks)."""
+def _relative(error: Any, scale: Any) -> float:
+    """The value error as a share of the task's realised return at the end of its latest
+    visit (returns differ between tasks)."""
     try:
-        error, realised = float(row["value_error"]), float(row["realised_return"])
-    except (KeyError, TypeError, ValueError):
+        error, scale = float(error), abs(float(scale))
+    except (TypeError, ValueError):
         return math.nan
-    return error / abs(realised) if realised else math.nan
+    return error / scale if scale > 0 and math.isfinite(scale) else math.nan
 
 
 def _finite(values: Iterable[Any]) -> list[float]:
@@ -132,7 +141,8 @@ def mechanism_table(groups: dict[str, list[Entry]]) -> Table | None:
         "Every seen task at every task end (diagnostics.csv, legion.train.diagnostics), by the "
         "task ends since the task was trained (age 0: the task just trained). Value error: "
         "the return the critic implies minus the realised discounted return from the same "
-        "start states (> 0: overestimation), also as a share of the realised return; action "
+        "start states (> 0: overestimation), also as a share of the task's realised return "
+        "at the end of its latest visit; action "
         "drift: mean absolute difference per action dimension to the task's own end; cos: "
         "the cosine between the current task's and the old task's gradients (actor, "
         "critics; < 0: interference). Mean within a seed, then mean and 95 % bootstrap "
