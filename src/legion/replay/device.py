@@ -28,17 +28,6 @@ import torch
 from legion.replay.batch import Batch, TorchBatch
 from legion.replay.storage import ReplayBuffer
 
-#: Torch dtypes of the stored fields (those of :class:`Batch`).
-DTYPES = {
-    "obs": torch.float32,
-    "action": torch.float32,
-    "reward": torch.float32,
-    "next_obs": torch.float32,
-    "terminal": torch.bool,
-    "task": torch.int32,
-}
-
-
 #: Values of ``replay.gather``.
 GATHER = ("auto", "host", "device")
 
@@ -59,22 +48,20 @@ class DeviceReplay:
         self.batch_size = int(batch_size)
         self.device = torch.device(device)
         self._pin = self.device.type == "cuda"
-        self._dims = {
-            "obs": (buffer.obs_dim,),
-            "action": (buffer.action_dim,),
-            "reward": (),
-            "next_obs": (buffer.obs_dim,),
-            "terminal": (),
-            "task": (),
+        #: each field's row shape and dtype, those of the buffer's own batches
+        self._fields = {
+            f.name: getattr(Batch.allocate(0, buffer.obs_dim, buffer.action_dim), f.name)
+            for f in fields(Batch)
         }
         self.rows = 0
-        self.store = {name: self._empty(0, name) for name in DTYPES}
+        self.store = {name: self._empty(0, name) for name in self._fields}
         #: the batch every :meth:`sample` fills (the same tensors every time)
-        self.batch = TorchBatch(**{name: self._empty(self.batch_size, name) for name in DTYPES})
+        self.batch = TorchBatch(**{n: self._empty(self.batch_size, n) for n in self._fields})
         buffer.track_writes()
 
     def _empty(self, n: int, name: str) -> torch.Tensor:
-        return torch.empty((n, *self._dims[name]), dtype=DTYPES[name], device=self.device)
+        like = torch.from_numpy(self._fields[name])
+        return torch.empty((n, *like.shape[1:]), dtype=like.dtype, device=self.device)
 
     def _send(self, array: np.ndarray) -> torch.Tensor:
         """A host array on the device (through pinned memory off the CPU, without waiting)."""
@@ -104,8 +91,8 @@ class DeviceReplay:
         self._grow(max(self.buffer.high_water, int(slots.max()) + 1))
         rows = self.buffer.rows(slots)
         index = self._send(slots)
-        for f in fields(Batch):
-            self.store[f.name].index_copy_(0, index, self._send(getattr(rows, f.name)))
+        for name, store in self.store.items():
+            store.index_copy_(0, index, self._send(getattr(rows, name)))
         return int(slots.size)
 
     def sample(self, *, record: bool = True) -> TorchBatch:
@@ -114,6 +101,6 @@ class DeviceReplay:
         slots = self.buffer.draw(self.batch_size, record=record)
         self.sync()
         index = self._send(slots)
-        for name in DTYPES:
-            torch.index_select(self.store[name], 0, index, out=getattr(self.batch, name))
+        for name, store in self.store.items():
+            torch.index_select(store, 0, index, out=getattr(self.batch, name))
         return self.batch

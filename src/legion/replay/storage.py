@@ -190,8 +190,7 @@ class ReplayBuffer:
         self._next_obs[slot] = next_obs
         self._terminal[slot] = terminal
         self._task[slot] = tid
-        if self._tracking and self._written is not None:
-            self._written.append(np.array([slot], np.int64))
+        self._mark_written(np.array([slot], np.int64))
 
     def add_batch(
         self,
@@ -288,8 +287,7 @@ class ReplayBuffer:
         self._reward[slots] = reward
         self._next_obs[slots] = next_obs
         self._terminal[slots] = terminal
-        if self._tracking and self._written is not None:
-            self._written.append(np.asarray(slots, np.int64))
+        self._mark_written(np.asarray(slots, np.int64))
 
     def _rebuild_index(self) -> None:
         slots = np.flatnonzero(self._task[: self._hw] >= 0)
@@ -348,6 +346,10 @@ class ReplayBuffer:
         returns every stored slot."""
         self._tracking = True
         self._written = None
+
+    def _mark_written(self, slots: np.ndarray) -> None:
+        if self._tracking and self._written is not None:
+            self._written.append(slots)
 
     def take_written(self) -> np.ndarray:
         """The distinct slots written since the last call (every stored slot on the first call

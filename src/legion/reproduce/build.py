@@ -118,9 +118,8 @@ def collect(experiment: Experiment, scale: str, results: Path) -> list[Entry]:
             if value in only[b.key] and seed in only["seed"]:
                 settings = {**b.cells[value], "seed": seed, "from": b.experiment}
                 borrowed.append(Entry(settings, e.summary, e.extras, e.path))
-    replaced = {kv for b in experiment.borrows for kv in b.replaces}
     own = load_entries(results) if (Path(results) / "index.json").is_file() else []
-    own = [e for e in own if not replaced & set(e.settings.items())]
+    own = [e for e in own if not experiment.replaced & set(e.settings.items())]
     return borrowed + own
 
 
@@ -272,19 +271,12 @@ def plan(
     """One row per trial (those matching ``only``, :func:`legion.sweep.spec.select`), first
     the cells it borrows from other experiments' sweeps (named ``LENDER/TRIAL``): name, env
     steps, seconds per step (measured), CPU-hours; and a closing line with the total."""
-    from legion.reproduce.experiments import get_experiment
     from legion.sweep.spec import select
 
     costs = measured_costs(roots)
-    cells = [
-        (f"{b.experiment}/", get_experiment(b.experiment).spec(scale), lender_only)
-        for b, lender_only in experiment.borrowed(scale, only)
-    ]
-    own = experiment.own_only(only or {})
-    if own is not None:
-        cells.append(("", experiment.spec(scale), own))
     rows, total, unknown, bounds, lent = [], 0.0, 0, 0, 0
-    for prefix, spec, sel in cells:
+    for part, sel in experiment.parts(scale, only):
+        prefix, spec = ("" if part is experiment else f"{part.name}/"), part.spec(scale)
         for trial in select(spec.trials(Path(".")), sel):
             steps, per_step, text, hours = _price(spec, trial, costs)
             rows.append([prefix + trial.name, steps, per_step, text])

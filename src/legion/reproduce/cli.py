@@ -85,19 +85,15 @@ def _reproduce(args: argparse.Namespace) -> int:
         print(total)
         return 0
     # the cells it shares with other experiments run in the lenders' sweeps (Borrow)
-    parts = [
-        (
-            get_experiment(b.experiment),
-            root.parent / f"{b.experiment}-{args.scale}",
-            lender_results(results, b.experiment, args.scale),
-            lender_only,
-        )
-        for b, lender_only in exp.borrowed(args.scale, only)
-    ]
-    own = exp.own_only(only)
-    if own is not None:
-        select(spec.trials(root), own)  # an --only this sweep cannot take fails before any run
-        parts.append((exp, root, results, own))
+    parts = []
+    for part, part_only in exp.parts(args.scale, only):
+        if part is exp:
+            select(spec.trials(root), part_only)  # a bad --only fails before any run
+            parts.append((exp, root, results, part_only))
+        else:
+            part_root = root.parent / f"{part.name}-{args.scale}"
+            part_results = lender_results(results, part.name, args.scale)
+            parts.append((part, part_root, part_results, part_only))
     if args.dry_run:
         for part, part_root, _, part_only in parts:
             part_spec = part.spec(args.scale)

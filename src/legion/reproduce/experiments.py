@@ -157,7 +157,7 @@ class Experiment:
         if scale not in self.grids:
             raise LegionError(f"{self.name} has no {scale!r} scale; scales: {sorted(self.grids)}")
         g = self.grids[scale]
-        drop = {kv for b in self.borrows for kv in b.replaces} if own else set()
+        drop = self.replaced if own else set()
 
         def values(key: str, v: Any) -> Any:
             if isinstance(v, dict):
@@ -193,10 +193,24 @@ class Experiment:
                 out.append((b, {b.key: values, "seed": seeds}))
         return out
 
+    @property
+    def replaced(self) -> set[tuple[str, str]]:
+        """The grid values (``key``, value) whose cells are borrowed (:attr:`Borrow.replaces`)."""
+        return {kv for b in self.borrows for kv in b.replaces}
+
+    def parts(
+        self, scale: str, only: dict[str, set[str]] | None = None
+    ) -> list[tuple[Experiment, dict[str, set[str]]]]:
+        """The sweeps that hold this experiment's cells selected by ``only``: each lender's
+        with its selection (:meth:`borrowed`), then its own (:meth:`own_only`), if any."""
+        out = [(get_experiment(b.experiment), sel) for b, sel in self.borrowed(scale, only)]
+        own = self.own_only(only or {})
+        return out + ([(self, own)] if own is not None else [])
+
     def own_only(self, only: dict[str, set[str]]) -> dict[str, set[str]] | None:
         """``only`` for this experiment's own sweep: without the values only its borrowed
         cells have; None where ``only`` selects borrowed cells alone."""
-        lent = {kv for b in self.borrows for kv in b.replaces}
+        lent = self.replaced
         out = {}
         for key, values in only.items():
             kept = {v for v in values if (key, v) not in lent}
