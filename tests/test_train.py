@@ -186,14 +186,21 @@ def test_the_run_clock_counts_cpu_time_not_waiting():
     from legion.train.clock import RunClock
 
     clock = RunClock()
+    outer = time.perf_counter()
     clock.start()
+    inner = time.perf_counter()
     t0 = time.process_time()
     while time.process_time() - t0 < 0.2:  # busy: CPU time
         pass
     time.sleep(0.3)  # waiting: wall time only
+    inner = time.perf_counter() - inner
     clock.stop()
-    assert 0.2 <= clock.cpu_seconds < 0.35
-    assert clock.train_seconds >= 0.5
+    outer = time.perf_counter() - outer
+    # wall time, the sleep included (the process's other threads can make CPU time outrun the
+    # wall clock during the busy stretch, so the bounds are the wall time measured around it)
+    assert 0.3 <= inner <= clock.train_seconds <= outer
+    # CPU time, the sleep excluded
+    assert 0.2 <= clock.cpu_seconds < clock.train_seconds - 0.2
     clock.start()
     assert clock.process_seconds() >= clock.cpu_seconds  # the stretch under way counts
     clock.stop()
