@@ -8,18 +8,22 @@ Prints, for the given network sizes and batch sizes, in one run on one machine:
 * end-to-end env steps/s of the lifelong training loop at one update per env step;
 * the same loop in Stable-Baselines3 (``pip install stable-baselines3==2.9.2``; skipped with a
   note when it is not installed) with the same network sizes and batch size;
+* with ``--compiles default reduce-overhead``, the same for the update through
+  :func:`torch.compile` (``sac.compile``; ``reduce-overhead`` captures CUDA graphs), timed
+  after the compilation;
 * with ``--recipes``, instead: each learner recipe (``legion.train.recipes``) at the CPU
   (``quick``) and the paper's sizes, updates/s and end-to-end env steps/s (at the recipe's own
   updates per env step), side by side with ``plain`` in the same run.
 
     python benchmarks/learner_throughput.py [--hidden 300 --layers 4] [--batches 128 512]
-        [--device cuda] [--gathers host device]
+        [--device cuda] [--gathers host device] [--compiles off default reduce-overhead]
     python benchmarks/learner_throughput.py --recipes plain layernorm simba crossq utd2-resets
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import platform
 import statistics
 import sys
@@ -29,7 +33,7 @@ import warnings
 
 import torch
 
-from legion.agents.sac import SAC, SACConfig
+from legion.agents.sac import COMPILE_MODES, SAC, SACConfig
 from legion.replay import TorchBatch
 
 
@@ -53,6 +57,11 @@ def gemm_peak(dtype: torch.dtype, device: str = "cpu", n: int = 2048, repeats: i
     return 2 * n**3 / min(times) / 1e9
 
 
+#: Updates before timing starts: a compiled update compiles on the first and captures its
+#: CUDA graphs on the next ones.
+WARM_UPDATES = 5
+
+
 def updates_per_s(cfg: SACConfig, seconds: float, device: str = "cpu") -> float:
     torch.manual_seed(0)
     sac = SAC(12, 4, 0, 10, cfg, device=device)
@@ -67,7 +76,7 @@ def updates_per_s(cfg: SACConfig, seconds: float, device: str = "cpu") -> float:
         task=torch.randint(0, 10, (b,), generator=g, dtype=torch.int32),
     )
     batch = TorchBatch(**{k: v.to(device) for k, v in fields.items()})
-    for _ in range(3):
+    for _ in range(WARM_UPDATES):  # compiled: compiles, then records its CUDA graphs
         sac.update(batch)
     sync(device)
     n, t0 = 0, time.perf_counter()
@@ -101,17 +110,19 @@ def legion_env_steps_per_s(
         f"sac.style={cfg.style}",
         f"sac.batch_size={cfg.batch_size}",
         f"sac.bf16={cfg.bf16}",
+        f"sac.compile={cfg.compile}",
         f"device={device}",
         *extra,
     ]
     with tempfile.TemporaryDirectory() as d:
         learner = Learner(resolve_config("smoke", over), f"{d}/run")
         learner.run.log = lambda message: None  # quiet
-        t = {}
+        t = {"updates": 0}
         orig = learner._update
 
         def timed_update():
-            if "start" not in t:
+            t["updates"] += 1
+            if t["updates"] == WARM_UPDATES + 1:
                 t["start"] = time.perf_counter()
                 t["step0"] = learner.pos.global_step
             orig()
@@ -166,6 +177,14 @@ def main() -> None:
         default=["auto"],
         help="replay.gather values of the end-to-end loop (host, device: legion.replay.device)",
     )
+    ap.add_argument("--precisions", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
+    ap.add_argument(
+        "--compiles",
+        nargs="+",
+        default=["off"],
+        choices=list(COMPILE_MODES),
+        help="sac.compile values (torch.compile modes; reduce-overhead: CUDA graphs)",
+    )
     ap.add_argument("--recipes", nargs="+", help="compare these recipes instead")
     ap.add_argument("--sizes", nargs="+", default=["quick", "paper"], help="with --recipes")
     args = ap.parse_args()
@@ -175,43 +194,48 @@ def main() -> None:
         return
     threads = torch.get_num_threads()
     dev = args.device
+    if dev == "cpu" and args.compiles != ["off"]:
+        # compile in this process: a pool of compile workers would share the measured cores
+        torch._inductor.config.compile_threads = 1
     p32, p16 = gemm_peak(torch.float32, dev), gemm_peak(torch.bfloat16, dev)
     where = torch.cuda.get_device_name() if dev.startswith("cuda") else f"threads {threads}"
     print(f"{where}; measured GEMM peak: fp32 {p32:.0f} GFLOP/s, bf16 {p16:.0f} GFLOP/s")
     print()
     head = (
-        f"{'batch':>6} {'precision':>9} {'updates/s':>10} {'GFLOP/upd':>10} {'GFLOP/s':>8} "
-        f"{'% peak':>7} {'gather':>7} {'LEGION env-steps/s':>19} {'SB3 env-steps/s':>16} "
-        f"{'ratio':>6}"
+        f"{'batch':>6} {'precision':>9} {'compile':>15} {'updates/s':>10} {'GFLOP/upd':>10} "
+        f"{'GFLOP/s':>8} {'% peak':>7} {'gather':>7} {'LEGION env-steps/s':>19} "
+        f"{'SB3 env-steps/s':>16} {'ratio':>6}"
     )
     print(head)
-    for batch in args.batches:
-        for bf16 in (False, True):
-            cfg = SACConfig(
-                hidden=args.hidden,
-                layers=args.layers,
-                style=args.style,
-                batch_size=batch,
-                bf16=bf16,
+    for batch, precision, compile_mode in itertools.product(
+        args.batches, args.precisions, args.compiles
+    ):
+        bf16 = precision == "bf16"
+        cfg = SACConfig(
+            hidden=args.hidden,
+            layers=args.layers,
+            style=args.style,
+            batch_size=batch,
+            bf16=bf16,
+            compile=compile_mode,
+        )
+        ups = statistics.median(updates_per_s(cfg, args.seconds, dev) for _ in range(args.repeats))
+        flops = SAC(12, 4, 0, 10, cfg).update_flops(batch) / 1e9
+        peak = p16 if bf16 else p32
+        eager_fp32 = not bf16 and compile_mode == "off"
+        sb3 = sb3_env_steps_per_s(cfg, args.steps) if eager_fp32 and dev == "cpu" else None
+        sb3_txt = f"{sb3:16.1f}" if sb3 else f"{'-':>16}"
+        for gather in args.gathers:
+            e2e = statistics.median(
+                legion_env_steps_per_s(cfg, args.steps, dev, (f"replay.gather={gather}",))
+                for _ in range(args.repeats)
             )
-            ups = statistics.median(
-                updates_per_s(cfg, args.seconds, dev) for _ in range(args.repeats)
+            ratio = f"{e2e / sb3:6.2f}" if sb3 else f"{'-':>6}"
+            print(
+                f"{batch:>6} {precision:>9} {compile_mode:>15} {ups:>10.1f} {flops:>10.2f} "
+                f"{ups * flops:>8.0f} {100 * ups * flops / peak:>6.0f}% {gather:>7} "
+                f"{e2e:>19.1f} {sb3_txt} {ratio}"
             )
-            flops = SAC(12, 4, 0, 10, cfg).update_flops(batch) / 1e9
-            peak = p16 if bf16 else p32
-            sb3 = None if bf16 or dev != "cpu" else sb3_env_steps_per_s(cfg, args.steps)
-            sb3_txt = f"{sb3:16.1f}" if sb3 else f"{'-':>16}"
-            for gather in args.gathers:
-                e2e = statistics.median(
-                    legion_env_steps_per_s(cfg, args.steps, dev, (f"replay.gather={gather}",))
-                    for _ in range(args.repeats)
-                )
-                ratio = f"{e2e / sb3:6.2f}" if sb3 else f"{'-':>6}"
-                print(
-                    f"{batch:>6} {'bf16' if bf16 else 'fp32':>9} {ups:>10.1f} {flops:>10.2f} "
-                    f"{ups * flops:>8.0f} {100 * ups * flops / peak:>6.0f}% {gather:>7} "
-                    f"{e2e:>19.1f} {sb3_txt} {ratio}"
-                )
     print()
     print(f"networks: actor and twin critics {args.layers}x{args.hidden} ({args.style})")
     print(f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}")

@@ -1,13 +1,15 @@
 """The GPU path (marked ``cuda``: run where torch sees a CUDA device, e.g. by
 ``benchmarks/gpu_check.sh``; skipped elsewhere)."""
 
+from dataclasses import fields
+
 import pytest
 import torch
 
 import runtools
 from legion.train.config import resolve_config
 from legion.train.lifelong import Learner
-from runtools import Crash, crash_after_checkpoint, read_csv
+from runtools import Crash, assert_same_curves, crash_after_checkpoint, read_csv
 
 pytestmark = pytest.mark.cuda
 
@@ -24,8 +26,10 @@ def test_a_cuda_run_resumes_exactly(tmp_path, monkeypatch):
         Learner(resolve_config("smoke", TINY), tmp_path / "run").train()
     undo()
     Learner(resolve_config("smoke", TINY), tmp_path / "run", resume=True).train()
-    for name in ("eval.csv", "train.csv", "episodes.csv"):
-        assert read_csv(tmp_path / "run" / name) == read_csv(tmp_path / "ref" / name), name
+    assert_same_curves(tmp_path / "run", tmp_path / "ref")  # train.csv less its steps/s
+    assert read_csv(tmp_path / "run" / "episodes.csv") == read_csv(
+        tmp_path / "ref" / "episodes.csv"
+    )
 
 
 def test_the_cuda_update_copies_batches_and_reaches_the_encoder(tmp_path):
@@ -45,3 +49,52 @@ def test_the_cuda_update_copies_batches_and_reaches_the_encoder(tmp_path):
     learner._update()
     after = list(learner.method.model.encoder_parameters())
     assert any(not torch.equal(a, b) for a, b in zip(before, after))
+
+
+@pytest.mark.parametrize("mode", ["default", "reduce-overhead"])
+def test_the_compiled_cuda_update_matches_the_eager_one(mode):
+    """``sac.compile`` on the GPU (``reduce-overhead``: CUDA graphs), with inductor drawing its
+    noise from torch's generator: the eager update's statistics, parameters and context
+    gradients over critic-only and full steps."""
+    import torch._inductor.config as inductor
+
+    from legion.agents.sac import SAC, SACConfig
+    from legion.replay import TorchBatch
+    from sactools import batch
+
+    runs = {}
+    with inductor.patch(fallback_random=True):
+        for compile_mode in ("off", mode):
+            torch.manual_seed(0)
+            cfg = SACConfig(hidden=64, policy_delay=2, compile=compile_mode)
+            sac = SAC(12, 4, 5, 2, cfg, device="cuda")
+            stats, grads = [], []
+            for step in range(6):
+                ctx = torch.randn(32, 5, generator=torch.Generator().manual_seed(step)).cuda()
+                ctx.requires_grad_(True)
+                torch.manual_seed(100 + step)
+                b = batch(seed=step)
+                b = TorchBatch(**{f.name: getattr(b, f.name).cuda() for f in fields(b)})
+                stats.append(sac.update(b, context=ctx, next_context=ctx.detach()).clone())
+                grads.append(ctx.grad.clone())
+            runs[compile_mode] = stats, grads, [p.detach() for p in sac.parameters()]
+    for eager, compiled in zip(runs["off"], runs[mode]):
+        for a, b in zip(eager, compiled):
+            torch.testing.assert_close(b, a, rtol=1e-3, atol=1e-4)
+
+
+def test_a_graphed_legion_run_resumes_exactly(tmp_path, monkeypatch):
+    """LEGION on the GPU with the update compiled into CUDA graphs: crashed after its
+    checkpoint and resumed, the curves of a run never stopped."""
+    over = TINY + ["sac.compile=reduce-overhead"]
+    ref = Learner(resolve_config("smoke", over), tmp_path / "ref")
+    ref.train()
+    undo = crash_after_checkpoint(monkeypatch, 600)
+    with pytest.raises(Crash):
+        Learner(resolve_config("smoke", over), tmp_path / "run").train()
+    undo()
+    Learner(resolve_config("smoke", over), tmp_path / "run", resume=True).train()
+    assert_same_curves(tmp_path / "run", tmp_path / "ref")  # train.csv less its steps/s
+    assert read_csv(tmp_path / "run" / "episodes.csv") == read_csv(
+        tmp_path / "ref" / "episodes.csv"
+    )

@@ -112,3 +112,33 @@ def test_bf16_autocast_runs():
     stats = sac.update(batch(n_tasks=1))
     assert torch.isfinite(stats).all()
     assert sac.critic.net[0].weight.dtype == torch.float32  # master weights stay fp32
+
+
+def test_an_unknown_compile_mode_is_refused():
+    with pytest.raises(ValueError, match="compile"):
+        SAC(12, 4, 0, 2, SACConfig(hidden=32, compile="graphs"))
+
+
+@pytest.mark.slow
+def test_a_compiled_update_matches_the_eager_one():
+    """``compile=default`` (with inductor drawing its noise from torch's generator, as eager
+    does): the same statistics, parameters and context gradients as the eager update, over
+    critic-only and full steps (``policy_delay`` 2)."""
+    import torch._inductor.config as inductor
+
+    runs = {}
+    with inductor.patch(fallback_random=True):
+        for mode in ("off", "default"):
+            torch.manual_seed(0)
+            sac = SAC(12, 4, 5, 2, SACConfig(hidden=32, policy_delay=2, compile=mode))
+            stats, grads = [], []
+            for step in range(3):
+                ctx = torch.randn(32, 5, generator=torch.Generator().manual_seed(step))
+                ctx.requires_grad_(True)
+                torch.manual_seed(100 + step)
+                stats.append(sac.update(batch(seed=step), context=ctx, next_context=ctx.detach()))
+                grads.append(ctx.grad)
+            runs[mode] = stats, grads, [p.detach() for p in sac.parameters()]
+    for eager, compiled in zip(runs["off"], runs["default"]):
+        for a, b in zip(eager, compiled):
+            torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)

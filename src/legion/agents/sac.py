@@ -27,6 +27,12 @@ Recipes (options of :class:`SACConfig`, each working under every method):
   optimiser start afresh while the replay buffer stays (Nikishin et al. 2022; D'Oro et al.
   2023); with ``updates_per_step`` > 1 this is the high update-to-data regime of both papers
   and of BRO (Nauman et al. 2024).
+
+``compile`` (``off``, ``default``, ``reduce-overhead``) runs the losses and their backward as
+one graph of :func:`torch.compile` (LeanRL's recipe for SAC, which also captures CUDA graphs:
+``reduce-overhead``); the optimiser step, target update and the methods' hooks stay eager.
+Compiled kernels round differently and draw their noise from their own generator, so a
+compiled run is reproducible but not bit-identical to an eager one.
 """
 
 from __future__ import annotations
@@ -53,6 +59,10 @@ from legion.agents.networks import (
 
 if TYPE_CHECKING:
     from legion.replay import TorchBatch
+
+#: Values of ``SACConfig.compile``: eager, or a mode of :func:`torch.compile`
+#: (``reduce-overhead`` captures CUDA graphs on a GPU).
+COMPILE_MODES = ("off", "default", "reduce-overhead")
 
 #: Names of the entries of the statistics tensor returned by :meth:`SAC.update`.
 STAT_NAMES = ("critic_loss", "actor_loss", "alpha_loss", "aux_loss", "q", "entropy", "alpha")
@@ -106,6 +116,9 @@ class SACConfig:
     reset_every: int = 0
     """Re-initialise actor, critics, temperatures and optimiser every this many updates,
     keeping the replay buffer (0: never)."""
+    compile: str = "off"
+    """The update's losses and backward through :func:`torch.compile`: one of
+    :data:`COMPILE_MODES` ('reduce-overhead' also captures CUDA graphs on a GPU)."""
 
 
 class SAC:
@@ -135,6 +148,8 @@ class SAC:
             raise ValueError(f"unknown network style {cfg.style!r}; valid: {', '.join(STYLES)}")
         if cfg.style == "batchrenorm" and cfg.target_network:
             raise ValueError("style 'batchrenorm' is CrossQ's and needs target_network=False")
+        if cfg.compile not in COMPILE_MODES:
+            raise ValueError(f"unknown compile {cfg.compile!r}; valid: {', '.join(COMPILE_MODES)}")
         self.obs_norm = RunningNorm(obs_dim).to(self.device) if cfg.running_obs_norm else None
         in_dim = obs_dim + context_dim
         self.actor = EnsembleMLP(
@@ -163,6 +178,10 @@ class SAC:
         self.extra_params: list[nn.Parameter] = []
         self.optimizer: torch.optim.Optimizer
         self.reset_optimizer()
+        self._update_losses: Callable[..., dict[str, torch.Tensor]] = self.losses
+        if cfg.compile != "off":
+            # guards on the modules: a reset or a method's replaced networks recompile
+            self._update_losses = torch.compile(self.losses, mode=cfg.compile)
 
     # ------------------------------------------------------------------ parameters
 
@@ -375,12 +394,15 @@ class SAC:
         if self.obs_norm is not None:
             self.obs_norm.update((batch.obs - self.obs_shift) / self.obs_scale)
         actor = self.updates % cfg.policy_delay == 0
-        out = self.losses(batch, context, next_context, actor=actor)
+        if cfg.compile == "reduce-overhead":
+            torch.compiler.cudagraph_mark_step_begin()  # the last step's outputs are done
+        out = self._update_losses(batch, context, next_context, actor=actor)
         total = out["critic_loss"]
         if actor:
             total = total + out["actor_loss"] + out["alpha_loss"]
+            # kept past later (critic-only) steps: copies, not a graph's reused outputs
             self._actor_stats = {
-                k: out[k].detach() for k in ("actor_loss", "alpha_loss", "entropy")
+                k: out[k].detach().clone() for k in ("actor_loss", "alpha_loss", "entropy")
             }
         aux = torch.zeros((), device=self.device) if auxiliary_loss is None else auxiliary_loss
         self.optimizer.zero_grad(set_to_none=True)

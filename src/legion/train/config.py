@@ -441,6 +441,13 @@ def validate(cfg: TrainConfig) -> None:
             f"({cfg.eval_layouts}): they are the first of the evaluation layouts"
         )
     from legion.agents.networks import STYLES
+    from legion.agents.sac import COMPILE_MODES
+
+    if cfg.sac.compile not in COMPILE_MODES:
+        raise LegionError(
+            f"config key sac.compile must be one of {', '.join(COMPILE_MODES)}, "
+            f"got {cfg.sac.compile!r}"
+        )
 
     if cfg.sac.style not in STYLES:
         raise LegionError(
