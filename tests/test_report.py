@@ -526,6 +526,27 @@ def test_grouping_counts_only_the_runs_own_method_settings(runs, tmp_path):
     ]
 
 
+def test_named_groups_keep_their_setting_and_the_reference_is_found_by_its_name(runs, tmp_path):
+    """``ReportOptions.names`` (a recipe's cells) names the groups in every table, and the
+    reference is the group of that name, not the first group of that method."""
+    base = _summary(runs["legion"])
+    paths = {}
+    for name, weight in (("legion+clone", 1.0), ("legion", 0.0)):  # the variant first
+        for seed in (0, 1):
+            s = _with_seed(base, seed, [[1.0, 0.5], [0.0, 1.0]] if weight else [[1.0, 0.0]] * 2)
+            s["config"]["config"].setdefault("legion", {})["clone_weight"] = weight
+            path = tmp_path / f"{name}-{seed}.json"
+            path.write_text(json.dumps(s))
+            paths[str(path)] = name
+    options = ReportOptions(tsne_snapshots=0, progress=False, reference="legion", names=paths)
+    markdown = render_markdown(make_report([load_run(p) for p in paths], options))
+    methods = [r[0] for r in _md_table(markdown, "Methods compared")[1:]]
+    assert methods == ["legion+clone", "legion"]
+    assert "**Paired comparisons against legion**" in markdown
+    assert "| legion − legion+clone | 0, 1 |" in markdown
+    assert "## legion+clone" in markdown and "Setting: legion.clone_weight=1.0." in markdown
+
+
 def test_continual_world_columns_and_runs_recorded_before_a_config_key_existed(tmp_path):
     """Committed `quick` summaries: seed 0 was written before the config had a `mode` key,
     seed 1 records its default; they are one group, and the Continual World columns are

@@ -8,8 +8,8 @@ several groups, a comparison of the methods comes first.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from legion.errors import LegionError
@@ -44,6 +44,10 @@ class ReportOptions:
         title: the report's title (default: from the runs).
         reference: the method the paired comparisons are made against (default: LEGION's
             group, else the first).
+        names: a name for the runs' groups, by each run's source (its summary's path as
+            given): a group whose runs all have the same name is called so instead of its
+            method and the config values in which it differs (e.g. a recipe's cell,
+            ``legion+clone``).
     """
 
     tsne_snapshots: int = 5
@@ -51,6 +55,7 @@ class ReportOptions:
     progress: bool = True
     title: str | None = None
     reference: str | None = None
+    names: Mapping[str, str] = field(default_factory=dict)
 
 
 def _run_line(run: RunRecord) -> str:
@@ -253,6 +258,10 @@ def make_report(runs: Sequence[RunRecord], options: ReportOptions | None = None)
     if not runs:
         raise LegionError("no runs given")
     groups = group_runs(runs)
+    for g in groups:
+        names = {options.names.get(str(r.source)) for r in g.runs}
+        if len(names) == 1 and None not in names:
+            g.label = names.pop()
     sections: list[Section] = []
     if len(groups) > 1:
         sections.append(_comparison_section(groups, options))

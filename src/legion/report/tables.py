@@ -412,12 +412,11 @@ def comparison_table(groups: Sequence[RunGroup]) -> Table:
 
 
 def reference_group(groups: Sequence[RunGroup], label: str | None = None) -> RunGroup:
-    """The group the paired comparisons are made against: the one labelled ``label``, else
-    the first LEGION group, else the first group."""
+    """The group the paired comparisons are made against: the one labelled ``label`` (else
+    the first of that method), else the first LEGION group, else the first group."""
     if label is not None:
-        for g in groups:
-            if label in (g.label, g.agent):
-                return g
+        for g in [g for g in groups if g.label == label] + [g for g in groups if g.agent == label]:
+            return g
         raise LegionError(
             f"no method {label!r} among the runs; methods: {', '.join(g.label for g in groups)}"
         )

@@ -123,6 +123,12 @@ def collect(experiment: Experiment, scale: str, results: Path) -> list[Entry]:
     return borrowed + own
 
 
+def cell_name(entry: Entry) -> str:
+    """The entry's cell of the experiment's grid, seed left out (``legion+clone``;
+    ``legion/reverse`` where the grid has two keys)."""
+    return "/".join(str(v) for k, v in entry.settings.items() if k not in ("seed", "from"))
+
+
 def measure_after(experiment: Experiment, scale: str, root: Path, log=print) -> list[Path]:
     """The experiment's measurement after training (:attr:`Experiment.after`) of every
     finished trial of its sweep in ``root`` that has none yet, into ``root/results``."""
@@ -167,6 +173,7 @@ def build(
         progress=False,
         title=f"{experiment.title} ({experiment.name}, {scale} scale)",
         reference=experiment.reference,
+        names={e.path: cell_name(e) for e in entries},
     )
     report = make_report(load_runs([Path(e.path) for e in entries]), options)
     spec = experiment.spec(scale)
