@@ -36,7 +36,7 @@ system-deps:
 	.ci/system-deps
 
 test: $(STAMP) lint system-deps
-	$(BIN)/pytest -q -m "not slow"
+	$(BIN)/pytest -q -m "not slow" --durations=20
 
 test-slow: $(STAMP)
 	$(BIN)/pytest -q -m slow
