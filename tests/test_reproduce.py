@@ -272,6 +272,24 @@ def test_the_plan_prices_trials_from_committed_summaries():
     assert "4 of them trials of another experiment's sweep" in total
 
 
+def test_runs_timed_only_with_the_diagnostics_price_those_without_as_an_upper_bound():
+    """The committed cpu-stream runs measure diagnostics and record CPU time: they price the
+    same method without diagnostics (``≤``, an upper bound) and a variant never timed (``≥``
+    their CPU time, a lower bound), not a wall time of another load."""
+    main = Path(__file__).parents[1] / "results" / "reproduce" / "main-cpu"
+    costs = measured_costs([str(main)])
+    legion_ms = [f"{c[0] * 1000:.1f} ms" for k, c in costs.items() if k[0] == "legion"]
+    assert len(legion_ms) == 1 and all(c[2] for c in costs.values())  # CPU time
+    rows, total = plan(get_experiment("orders"), "cpu", [str(main)], {"seed": {"0"}})
+    own = {r[0]: r for r in rows if not r[0].startswith("main/")}
+    assert own["agent-legion_stream-reverse_seed-0"][2] == "≤ " + legion_ms[0]
+    assert "an upper bound" in total
+    rows, total = plan(get_experiment("remedies"), "cpu", [str(main)], {"seed": {"0"}})
+    by_name = {r[0]: r for r in rows}
+    assert by_name["variant-legion-heads_seed-0"][2] == "≥ " + legion_ms[0]
+    assert by_name["main/agent-legion_seed-0"][2] == legion_ms[0]
+
+
 def test_the_command_lists_plans_and_names_unknown_experiments(tmp_path):
     out = legion("reproduce", "--list").stdout
     assert all(name in out for name in EXPERIMENTS)

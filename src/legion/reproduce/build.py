@@ -245,11 +245,11 @@ def _shape(cfg: dict[str, Any]) -> tuple:
     )
 
 
-def measured_costs(roots: list[str]) -> dict[tuple, tuple[float, list[str]]]:
-    """Median seconds per env step of committed run summaries, by :func:`_shape`, and the
-    files behind each. A summary's process CPU time (``cpu_seconds``) is the measure where it
-    has one, since it does not grow when the run shares the machine; where no summary of a
-    shape has it, its wall time (training + evaluation)."""
+def measured_costs(roots: list[str]) -> dict[tuple, tuple[float, list[str], bool]]:
+    """Median seconds per env step of committed run summaries, by :func:`_shape`, the files
+    behind each, and whether they are CPU time. A summary's process CPU time (``cpu_seconds``)
+    is the measure where it has one, since it does not grow when the run shares the machine;
+    where no summary of a shape has it, its wall time (training + evaluation)."""
     found: dict[tuple, list[tuple[bool, float, str]]] = {}
     for root in roots:
         for f in sorted(glob.glob(str(Path(root) / "**" / "*.json"), recursive=True)):
@@ -265,7 +265,8 @@ def measured_costs(roots: list[str]) -> dict[tuple, tuple[float, list[str]]]:
     out = {}
     for shape, rows in found.items():
         best = [r for r in rows if r[0]] or rows
-        out[shape] = (float(np.median([s for _, s, _ in best])), [f for _, _, f in best])
+        cpu = bool(best[0][0])
+        out[shape] = (float(np.median([s for _, s, _ in best])), [f for _, _, f in best], cpu)
     return out
 
 
@@ -281,7 +282,7 @@ def plan(
     from legion.sweep.spec import select
 
     costs = measured_costs(roots)
-    rows, total, unknown, bounds, lent = [], 0.0, 0, 0, 0
+    rows, total, unknown, bounds, uppers, lent = [], 0.0, 0, 0, 0, 0
     for part, sel in experiment.parts(scale, only):
         prefix, spec = ("" if part is experiment else f"{part.name}/"), part.spec(scale)
         for trial in select(spec.trials(Path(".")), sel):
@@ -293,6 +294,7 @@ def plan(
                 continue
             total += hours
             bounds += per_step.startswith("≥")
+            uppers += per_step.startswith("≤")
     line = f"{len(rows)} trials, {total:.1f} CPU-hours measured"
     if lent:
         line += (
@@ -303,6 +305,11 @@ def plan(
         line += (
             f" ({bounds} trial(s) priced at their plain method's cost, a lower bound: their "
             "variant adds work no committed summary has timed)"
+        )
+    if uppers:
+        line += (
+            f" ({uppers} trial(s) priced at the CPU time of the same runs with the "
+            "diagnostics, an upper bound: no committed summary times them without)"
         )
     if unknown:
         line += f" + {unknown} trial(s) whose method and size no committed summary has timed"
@@ -321,11 +328,17 @@ def _price(spec, trial, costs) -> tuple[str, str, str, float | None]:
     if cfg.mode == "multitask":
         steps = cfg.steps_per_task * len(stream.unique_tasks)
     shape = _shape(cfg.to_dict())
-    cost, at_least = costs.get(shape), ""
-    if cost is None and shape[5:] != PLAIN:
+    cost, bound = costs.get(shape), ""
+    observed = costs.get(shape[:-1] + (True,))
+    if not shape[-1] and observed and observed[2] and not (cost and cost[2]):
+        # timed only by wall time, which grows with the machine's load, or not at all: the
+        # CPU time of the same runs with the diagnostics, which add work, an upper bound
+        cost, bound = observed, "≤ "
+    if cost is None and shape[5:7] != PLAIN[:2]:
         # a variant with extra work never timed: its plain method's cost, a lower bound
-        cost, at_least = costs.get(shape[:5] + PLAIN), "≥ "
+        plain = costs.get(shape[:5] + PLAIN[:2] + shape[-1:]) or costs.get(shape[:5] + PLAIN)
+        cost, bound = plain, "≥ "
     if cost is None:
         return f"{steps:,}", "not measured", "?", None
     hours = steps * cost[0] * spec.threads / 3600
-    return f"{steps:,}", f"{at_least}{cost[0] * 1000:.1f} ms", f"{at_least}{hours:.2f}", hours
+    return f"{steps:,}", f"{bound}{cost[0] * 1000:.1f} ms", f"{bound}{hours:.2f}", hours
