@@ -26,7 +26,7 @@ from legion.reproduce.experiments import (
 )
 from legion.sweep.spec import parse_spec, select
 from legion.train.config import resolve_config, training_settings
-from runtools import legion
+from runtools import LEGION, legion
 
 COMMITTED = Path(__file__).resolve().parents[1] / "results" / "quick-heldout"
 
@@ -288,6 +288,31 @@ def test_runs_timed_only_with_the_diagnostics_price_those_without_as_an_upper_bo
     by_name = {r[0]: r for r in rows}
     assert by_name["variant-legion-heads_seed-0"][2] == "≥ " + legion_ms[0]
     assert by_name["main/agent-legion_seed-0"][2] == legion_ms[0]
+
+
+def test_building_a_lender_rebuilds_the_reports_that_borrow_from_it(tmp_path):
+    """`legion reproduce main --build-only` also rebuilds remedies' report, built before,
+    since it reads main's summaries; an experiment whose report was never built stays so."""
+    import subprocess
+
+    repo = Path(__file__).resolve().parents[1]
+    for name in ("main-cpu", "remedies-cpu"):
+        shutil.copytree(
+            repo / "results" / "reproduce" / name, tmp_path / "results" / "reproduce" / name
+        )
+    stale = tmp_path / "docs" / "results" / "remedies" / "report.md"
+    stale.parent.mkdir(parents=True)
+    stale.write_text("stale\n")
+    proc = subprocess.run(
+        [*LEGION, "reproduce", "main", "--scale", "cpu", "--build-only"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert "remedies/report.html (it borrows main's trials)" in proc.stdout
+    assert stale.read_text() == (repo / "docs" / "results" / "remedies" / "report.md").read_text()
+    assert not (tmp_path / "docs" / "results" / "ablations").exists()  # never built
 
 
 def test_the_command_lists_plans_and_names_unknown_experiments(tmp_path):

@@ -139,6 +139,17 @@ def _reproduce(args: argparse.Namespace) -> int:
     if args.docs is None:
         from legion.reproduce.overview import update_page
 
+        # the reports built before of experiments that borrow this one's trials read its
+        # summaries too: rebuilt, so that none is left behind the summaries it reads
+        for other in EXPERIMENTS.values():
+            other_docs = docs.parent / (other.name + docs.name[len(exp.name) :])
+            if other is exp or not any(b.experiment == exp.name for b in other.borrows):
+                continue
+            if (other_docs / "report.md").is_file():
+                other_results = lender_results(results, other.name, args.scale)
+                other_command = f"legion reproduce {other.name} --scale {args.scale} --build-only"
+                done = build(other, args.scale, other_results, other_docs, other_command)
+                print(f"report: {done['html']} (it borrows {exp.name}'s trials)")
         if update_page(Path(args.page), docs.parent):
             print(f"{args.page}: its opening table now includes {exp.name} ({args.scale})")
     return 0
