@@ -144,6 +144,27 @@ def crash_after_checkpoint(monkeypatch, step: int):
     return lambda: monkeypatch.setattr(Learner, "checkpoint", checkpoint)
 
 
+def assert_resumes_exactly(tmp_path: Path, monkeypatch, overrides: list[str], step: int = 600):
+    """A ``smoke`` run with ``overrides``, crashed right after its checkpoint at ``step`` and
+    resumed, writes the curves and episodes of the same run never stopped."""
+    from legion.train.config import resolve_config
+    from legion.train.lifelong import Learner
+
+    Learner(resolve_config("smoke", overrides), tmp_path / "ref").train()
+    undo = crash_after_checkpoint(monkeypatch, step)
+    try:
+        Learner(resolve_config("smoke", overrides), tmp_path / "run").train()
+    except Crash:
+        pass
+    else:
+        raise AssertionError(f"the run did not reach its checkpoint at step {step}")
+    undo()
+    Learner(resolve_config("smoke", overrides), tmp_path / "run", resume=True).train()
+    assert_same_curves(tmp_path / "run", tmp_path / "ref")  # train.csv less its steps/s
+    episodes = [read_csv(tmp_path / name / "episodes.csv") for name in ("run", "ref")]
+    assert episodes[0] == episodes[1]
+
+
 def signal_after_checkpoint(
     args: list[str], out: Path, checkpoint: str, sig: int, timeout: float = 180
 ) -> tuple[int, str]:

@@ -9,7 +9,7 @@ import torch
 import runtools
 from legion.train.config import resolve_config
 from legion.train.lifelong import Learner
-from runtools import Crash, assert_same_curves, crash_after_checkpoint, read_csv
+from runtools import assert_resumes_exactly
 
 pytestmark = pytest.mark.cuda
 
@@ -19,17 +19,7 @@ TINY = [*runtools.TINY, "eval_layouts=1", "device=cuda"]
 def test_a_cuda_run_resumes_exactly(tmp_path, monkeypatch):
     """LEGION on the GPU, crashed after its checkpoint at step 600 and resumed: the same
     curves as a run never stopped (the CUDA generator is in the checkpoint)."""
-    ref = Learner(resolve_config("smoke", TINY), tmp_path / "ref")
-    ref.train()
-    undo = crash_after_checkpoint(monkeypatch, 600)
-    with pytest.raises(Crash):
-        Learner(resolve_config("smoke", TINY), tmp_path / "run").train()
-    undo()
-    Learner(resolve_config("smoke", TINY), tmp_path / "run", resume=True).train()
-    assert_same_curves(tmp_path / "run", tmp_path / "ref")  # train.csv less its steps/s
-    assert read_csv(tmp_path / "run" / "episodes.csv") == read_csv(
-        tmp_path / "ref" / "episodes.csv"
-    )
+    assert_resumes_exactly(tmp_path, monkeypatch, TINY)
 
 
 def test_the_cuda_update_copies_batches_and_reaches_the_encoder(tmp_path):
@@ -86,15 +76,4 @@ def test_the_compiled_cuda_update_matches_the_eager_one(mode):
 def test_a_graphed_legion_run_resumes_exactly(tmp_path, monkeypatch):
     """LEGION on the GPU with the update compiled into CUDA graphs: crashed after its
     checkpoint and resumed, the curves of a run never stopped."""
-    over = TINY + ["sac.compile=reduce-overhead"]
-    ref = Learner(resolve_config("smoke", over), tmp_path / "ref")
-    ref.train()
-    undo = crash_after_checkpoint(monkeypatch, 600)
-    with pytest.raises(Crash):
-        Learner(resolve_config("smoke", over), tmp_path / "run").train()
-    undo()
-    Learner(resolve_config("smoke", over), tmp_path / "run", resume=True).train()
-    assert_same_curves(tmp_path / "run", tmp_path / "ref")  # train.csv less its steps/s
-    assert read_csv(tmp_path / "run" / "episodes.csv") == read_csv(
-        tmp_path / "ref" / "episodes.csv"
-    )
+    assert_resumes_exactly(tmp_path, monkeypatch, [*TINY, "sac.compile=reduce-overhead"])

@@ -145,16 +145,6 @@ def test_a_compiled_legion_run_resumes_exactly(tmp_path, monkeypatch):
     resumed, the curves of a run never stopped (the compiled kernels' noise comes from torch's
     generator, which the checkpoint holds)."""
     from runtools import TINY as RUN
-    from runtools import Crash, assert_same_curves, crash_after_checkpoint, read_csv
+    from runtools import assert_resumes_exactly
 
-    over = [*RUN, "eval_layouts=1", "sac.compile=default"]
-    Learner(resolve_config("smoke", over), tmp_path / "ref").train()
-    undo = crash_after_checkpoint(monkeypatch, 600)
-    with pytest.raises(Crash):
-        Learner(resolve_config("smoke", over), tmp_path / "run").train()
-    undo()
-    Learner(resolve_config("smoke", over), tmp_path / "run", resume=True).train()
-    assert_same_curves(tmp_path / "run", tmp_path / "ref")  # train.csv less its steps/s
-    assert read_csv(tmp_path / "run" / "episodes.csv") == read_csv(
-        tmp_path / "ref" / "episodes.csv"
-    )
+    assert_resumes_exactly(tmp_path, monkeypatch, [*RUN, "eval_layouts=1", "sac.compile=default"])
