@@ -19,6 +19,8 @@ from legion.reproduce.experiments import (
     EXPERIMENTS,
     SCALES,
     Entry,
+    components_added,
+    components_reused,
     continuity,
     get_experiment,
     improvement,
@@ -64,7 +66,7 @@ def test_every_recipe_is_a_valid_sweep_at_both_scales(name, scale):
     spec = get_experiment(name).spec(scale)
     again = parse_spec(spec.to_dict(), f"{name}-{scale}")  # every cell resolves to a config
     assert again.to_dict() == spec.to_dict()
-    assert len(spec.trials(Path("."))) >= 6
+    assert len(spec.trials(Path("."))) >= 3
     seeds = {dict(t.settings).get("seed") for t in spec.trials(Path("."))}
     assert len(seeds) >= 3
 
@@ -224,6 +226,53 @@ def test_fewshot_improvement_is_the_mean_over_tasks_in_percent():
     assert [r.paper for r in rows] == ["11.96", "21.36"]
 
 
+def test_loop_twice_reads_each_tasks_component_on_each_loop_from_the_gathered_record(tmp_path):
+    """Fig. 3f's measurement: the components at the end of each loop and whether each task's
+    latents stay in their component, from the run's knowledge/loops.json as the sweep gathers
+    it (TRIAL.knowledge.json)."""
+
+    def loops(first, second, k):
+        return {
+            "format": "legion.knowledge-record/1",
+            "loops": [
+                {"loop": i, "n_components": n, "task_components": c}
+                for i, (c, n) in enumerate(((first, 3), (second, k)))
+            ],
+        }
+
+    s = committed("legion", 0)
+    kept = loops({"a": 0, "b": 1, "c": 3}, {"a": 0, "b": 1, "c": 3}, 3)
+    moved = loops({"a": 0, "b": 1, "c": 3}, {"a": 0, "b": 4, "c": 5}, 5)  # two new ones
+    out = gathered(tmp_path, [({"agent": "legion", "seed": str(i)}, s) for i in range(2)])
+    index = json.loads((out / "index.json").read_text())
+    for i, record in enumerate((kept, moved)):
+        (out / f"trial{i}.knowledge.json").write_text(json.dumps(record))
+        index["trials"][i]["records"] = {"knowledge": f"trial{i}.knowledge.json"}
+    (out / "index.json").write_text(json.dumps(index))
+    entries = load_entries(out)
+    assert [components_reused(e) for e in entries] == [1.0, pytest.approx(1 / 3)]
+    assert [components_added(e) for e in entries] == [0.0, 2.0]
+    exp = get_experiment("loop-twice")
+    table = exp.tables(entries)[1]
+    assert table.header[-4:] == ["a", "b", "c", "tasks in their component"]
+    assert table.rows[1][2:] == ["3", "5", "0 → 0", "1 → 4", "3 → 5", "0.33"]
+    rows = {r.quantity: r for r in exp.headline(entries, "cpu")}
+    assert rows["LEGION tasks in their loop-1 component"].ours.startswith("0.67 [")
+    assert rows["LEGION components added by loop 2"].ours.startswith("1.00 [")
+    # a run of one loop, or one without the record, has no such measurement
+    assert math.isnan(components_reused(Entry({}, s)))
+    assert len(exp.tables([Entry({"agent": "legion", "seed": "0"}, s)])) == 1
+
+
+def test_a_recipe_cut_to_its_budget_says_so_in_its_plan_and_report():
+    for name in ("orders", "loop-twice"):
+        cut = get_experiment(name).cut("cpu")
+        assert cut and cut.startswith("Cut to fit about 6 CPU-hours")
+        assert get_experiment(name).cut("paper") is None
+    proc = legion("reproduce", "loop-twice", "--scale", "cpu", "--plan")
+    assert get_experiment("loop-twice").cut("cpu") in proc.stdout
+
+
 def test_continuity_compares_a_task_at_its_first_end_with_the_start_of_its_second_visit():
     def rec(loop, task, success):
         return {"end_of_task": True, "loop": loop, "trained_task": task, "success": success}
@@ -255,7 +304,7 @@ def test_the_plan_prices_trials_from_committed_summaries():
     costs = measured_costs([str(COMMITTED)])
     assert costs  # the held-out seeds time finetune and legion
     rows, total = plan(get_experiment("loop-twice"), "cpu", [str(COMMITTED)])
-    assert len(rows) == 6 and "CPU-hours measured" in total
+    assert len(rows) == 3 and "CPU-hours measured" in total
     assert all(r[3] != "?" for r in rows)
     legion_row = [r for r in rows if r[0].startswith("agent-legion")][0]
     assert legion_row[1] == f"{len(CPU_TASKS) * 50_000 * 2:,}"  # the cpu stream twice
@@ -282,7 +331,7 @@ def test_runs_timed_only_with_the_diagnostics_price_those_without_as_an_upper_bo
     assert len(legion_ms) == 1 and all(c[2] for c in costs.values())  # CPU time
     rows, total = plan(get_experiment("orders"), "cpu", [str(main)], {"seed": {"0"}})
     own = {r[0]: r for r in rows if not r[0].startswith("main/")}
-    assert own["agent-legion_stream-reverse_seed-0"][2] == "≤ " + legion_ms[0]
+    assert own["variant-legion-reverse_seed-0"][2] == "≤ " + legion_ms[0]
     assert "an upper bound" in total
     rows, total = plan(get_experiment("remedies"), "cpu", [str(main)], {"seed": {"0"}})
     by_name = {r[0]: r for r in rows}

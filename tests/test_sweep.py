@@ -315,3 +315,28 @@ def test_on_a_terminal_the_table_stays_below_the_events_and_is_redrawn_in_place(
     plain.line("e")
     plain.table("t2")
     assert pipe.getvalue() == "t\ne\nt2\n"  # no escape codes into a file
+
+
+def test_gather_copies_each_record_a_finished_run_wrote_beside_its_summary(tmp_path):
+    """CSV records and LEGION's knowledge record (knowledge/loops.json) are gathered as
+    TRIAL.KIND.EXT and named in the index; an unfinished trial's are not."""
+    from legion.sweep.run import gather
+
+    spec = parse_spec({"name": "t", "preset": "smoke", "grid": {"seed": [0, 1]}})
+    trials = spec.trials(tmp_path)
+    done = trials[0].out
+    (done / "knowledge").mkdir(parents=True)
+    (done / "summary.json").write_text(json.dumps({"global_step": 3000}))
+    (done / "probe.csv").write_text("step,success\n3000,1.0\n")
+    (done / "knowledge" / "loops.json").write_text(json.dumps({"loops": [{"loop": 0}]}))
+    (trials[1].out / "knowledge").mkdir(parents=True)
+    (trials[1].out / "knowledge" / "loops.json").write_text("{}")  # not finished
+    index = gather(spec, tmp_path, trials)
+    first, second = index["trials"]
+    assert first["records"] == {
+        "probe": f"{first['trial']}.probe.csv",
+        "knowledge": f"{first['trial']}.knowledge.json",
+    }
+    assert "records" not in second and second["summary"] is None
+    copied = json.loads((tmp_path / "results" / first["records"]["knowledge"]).read_text())
+    assert copied == {"loops": [{"loop": 0}]}

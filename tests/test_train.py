@@ -384,3 +384,16 @@ def test_checkpoint_loads_without_executing_code(reference_run):
     state = torch.load(ckpt / "model.pt", weights_only=True)
     assert "sac" in state and "actor" in state["sac"]
     assert Path(ckpt / "state.json").read_text().startswith("{")
+
+
+def test_the_train_help_names_every_preset():
+    import argparse
+
+    from legion.train.cli import register
+    from legion.train.config import PRESETS
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    train = parser._subparsers._group_actions[0].choices["train"]
+    (preset,) = [a for a in train._actions if "--preset" in a.option_strings]
+    assert all(name in preset.help for name in PRESETS)

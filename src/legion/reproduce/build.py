@@ -59,8 +59,11 @@ def _index_rows(results: Path) -> list[tuple[dict[str, Any], Path, dict[str, Pat
 AFTER_KINDS = ("compose",)
 
 
-def read_records(path: Path) -> list[dict[str, Any]]:
-    """A gathered record (``TRIAL.KIND.csv``) as rows, numbers as floats."""
+def read_records(path: Path) -> Any:
+    """A gathered record: ``TRIAL.KIND.csv`` as rows (numbers as floats), ``TRIAL.KIND.json``
+    as its data."""
+    if path.suffix == ".json":
+        return json.loads(path.read_text())
     with open(path, newline="") as fh:
         return [{k: _number(v) for k, v in row.items()} for row in csv.DictReader(fh)]
 
@@ -75,7 +78,8 @@ def _number(text: str) -> Any:
 def load_entries(results: Path) -> list[Entry]:
     """The finished trials of a gathered sweep with their run summaries, and as their extras
     what was measured after training (``TRIAL.KIND.json`` beside ``TRIAL.json``) and the
-    run's records that the index names (``TRIAL.KIND.csv``, :data:`legion.sweep.run.RECORDS`)."""
+    run's records that the index names (``TRIAL.KIND.csv`` or ``.json``,
+    :data:`legion.sweep.run.RECORDS`)."""
     entries = []
     for settings, f, records in _index_rows(results):
         extras: dict[str, Any] = {
@@ -198,6 +202,7 @@ def build(
                 f"{spec.preset}){''.join(f'; with {t}' for t in lent)}; rebuilt with "
                 f"`{command}`.",
                 *missing,
+                *([cut] if (cut := experiment.cut(scale)) else []),
                 *experiment.notes,
             ],
             tables=tables,

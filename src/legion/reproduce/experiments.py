@@ -75,7 +75,11 @@ class Entry:
         return float(self.summary["metrics"]["final_average_success"])
 
     def loop_metric(self, key: str, loop: int = -1) -> float:
-        value = self.summary["metrics"].get("loops", [{}])[loop].get(key)
+        """A metric of one loop of the stream (NaN where the run has no such loop)."""
+        loops = self.summary["metrics"].get("loops") or [{}]
+        if not -len(loops) <= loop < len(loops):
+            return math.nan
+        value = loops[loop].get(key)
         return math.nan if value is None else float(value)
 
 
@@ -131,7 +135,8 @@ class Experiment:
     paper: str
     """What the paper reports, with where."""
     grids: dict[str, dict[str, Any]]
-    """Per scale: the sweep's ``preset``, ``grid`` and ``overrides``."""
+    """Per scale: the sweep's ``preset``, ``grid``, ``overrides`` and ``variants``, and
+    ``cut``: how the grid was cut down to the scale's budget (said in the report and plan)."""
     tables: Callable[[list[Entry]], list[Table]]
     headline: Callable[[list[Entry], str], list[HeadlineRow]]
     reference: str | None = None
@@ -174,6 +179,10 @@ class Experiment:
                 k: list(v) for k, v in g.get("variants", {}).items() if ("variant", k) not in drop
             },
         )
+
+    def cut(self, scale: str) -> str | None:
+        """How the grid at ``scale`` was cut down to its compute budget, if it was."""
+        return self.grids.get(scale, {}).get("cut")
 
     def seeds(self, scale: str) -> list[str]:
         """The seeds of the sweep at ``scale`` (as the grid's setting text)."""
@@ -488,6 +497,33 @@ def continuity(e: Entry) -> float:
     return float(np.mean(gaps)) if gaps else math.nan
 
 
+def loop_knowledge(e: Entry) -> list[dict[str, Any]]:
+    """The knowledge space at the end of each loop (the run's ``knowledge/loops.json``,
+    gathered as ``TRIAL.knowledge.json``): ``n_components`` and ``task_components``."""
+    return list((e.extras.get("knowledge") or {}).get("loops", []))
+
+
+def components_added(e: Entry) -> float:
+    """Components at the end of the second loop minus those at the end of the first (0: the
+    second loop added none; Fig. 3f)."""
+    loops = loop_knowledge(e)
+    if len(loops) < 2:
+        return math.nan
+    return float(loops[1]["n_components"] - loops[0]["n_components"])
+
+
+def components_reused(e: Entry) -> float:
+    """The share of tasks whose latents are in the same component at the end of both loops."""
+    loops = loop_knowledge(e)
+    if len(loops) < 2:
+        return math.nan
+    first, second = loops[0]["task_components"], loops[1]["task_components"]
+    tasks = [t for t in first if t in second]
+    if not tasks:
+        return math.nan
+    return float(np.mean([first[t] == second[t] for t in tasks]))
+
+
 def _loop_tables(entries: list[Entry]) -> list[Table]:
     rows = []
     for name, es in by(entries, lambda e: e.agent).items():
@@ -503,11 +539,42 @@ def _loop_tables(entries: list[Entry]) -> list[Table]:
     note = (
         "P(T) at the end of each loop, and the mean change of each task's success between the "
         "end of its first visit and the start of its second (0: the second loop starts where "
-        "the first ended). The knowledge space's components per loop are in each LEGION run's "
-        "knowledge/loops.json (`legion knowledge show RUN`)."
+        "the first ended)."
     )
     header = ["method", "seeds", "P(T) loop 1", "P(T) loop 2", "start of loop 2 − end of loop 1"]
-    return [Table("The stream twice", header, rows, note)]
+    out = [Table("The stream twice", header, rows, note)]
+    knowledge = []
+    for e in sorted(entries, key=lambda e: (e.agent, e.seed)):
+        loops = loop_knowledge(e)
+        if len(loops) < 2:
+            continue
+        tasks = list(loops[0]["task_components"])
+        knowledge.append(
+            [
+                e.agent,
+                str(e.seed),
+                str(loops[0]["n_components"]),
+                str(loops[1]["n_components"]),
+                *[
+                    f"{loops[0]['task_components'][t]} → {loops[1]['task_components'].get(t, '-')}"
+                    for t in tasks
+                ],
+                f"{components_reused(e):.2f}",
+            ]
+        )
+    if knowledge:
+        out.append(
+            Table(
+                "The knowledge space on each loop (Fig. 3f)",
+                ["method", "seed", "K loop 1", "K loop 2", *tasks, "tasks in their component"],
+                knowledge,
+                "Components at the end of each loop, and for each task the component its "
+                "latents fall in at the end of loop 1 → loop 2 (the run's knowledge/loops.json; "
+                "component ids are the knowledge space's own). The paper: every task keeps its "
+                "component and no component is added.",
+            )
+        )
+    return out
 
 
 def _loop_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
@@ -515,7 +582,7 @@ def _loop_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
     if not legion:
         return []
     est = ci([continuity(e) for e in legion])
-    return [
+    rows = [
         HeadlineRow(
             "loop-twice",
             "LEGION success kept into loop 2 (Δ)",
@@ -524,6 +591,27 @@ def _loop_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
             verdict(0.0, est, scale),
         )
     ]
+    known = [e for e in legion if len(loop_knowledge(e)) >= 2]
+    if known:
+        reused = ci([components_reused(e) for e in known])
+        added = ci([components_added(e) for e in known])
+        rows += [
+            HeadlineRow(
+                "loop-twice",
+                "LEGION tasks in their loop-1 component",
+                "1.00 (Fig. 3f)",
+                ours(reused, len(known)),
+                verdict(1.0, reused, scale),
+            ),
+            HeadlineRow(
+                "loop-twice",
+                "LEGION components added by loop 2",
+                "0 (Fig. 3f)",
+                ours(added, len(known)),
+                verdict(0.0, added, scale),
+            ),
+        ]
+    return rows
 
 
 # ---------------------------------------------------------------------- ablations
@@ -763,6 +851,8 @@ def _long_horizon_headline(entries: list[Entry], scale: str) -> list[HeadlineRow
 # ---------------------------------------------------------------------- the registry
 
 STREAM = ",".join(CPU_TASKS)
+REVERSE = ",".join(CPU_TASKS[::-1])
+RANDOM = ",".join((CPU_TASKS[1], CPU_TASKS[0], *CPU_TASKS[2:]))
 CPU_COMMON = ["tensorboard=false"]
 PAPER_COMMON = ["tensorboard=false"]
 #: What every run of ``main`` and ``remedies`` measures besides training: the diagnostics of
@@ -812,23 +902,28 @@ EXPERIMENTS: dict[str, Experiment] = {
             {
                 "cpu": {
                     "preset": CPU_PRESET,
-                    "grid": {
-                        "agent": ["legion", "finetune"],
-                        "stream": {
-                            "easy-to-hard": STREAM,
-                            "reverse": ",".join(CPU_TASKS[::-1]),
-                            "random": ",".join((CPU_TASKS[1], CPU_TASKS[0], *CPU_TASKS[2:])),
-                        },
-                        "seed": [0, 1, 2],
+                    "grid": {"seed": [0, 1, 2]},
+                    "variants": {
+                        "legion": ["agent=legion", f"stream={STREAM}"],
+                        "finetune": ["agent=finetune", f"stream={STREAM}"],
+                        "legion-reverse": ["agent=legion", f"stream={REVERSE}"],
+                        "legion-random": ["agent=legion", f"stream={RANDOM}"],
                     },
                     "overrides": CPU_COMMON,
+                    "cut": "Cut to fit about 6 CPU-hours: fine-tuning runs the easy-to-hard "
+                    "order only (main's trials); LEGION runs all three orders, three seeds.",
                 },
                 "paper": {
                     "preset": "paper",
-                    "grid": {
-                        "agent": ["legion", "finetune"],
-                        "stream": ["easy-to-hard", "reverse", "random"],
-                        "seed": [0, 1, 2],
+                    "grid": {"seed": [0, 1, 2]},
+                    "variants": {
+                        f"{agent}{suffix}": [f"agent={agent}", f"stream={order}"]
+                        for agent in ("legion", "finetune")
+                        for order, suffix in (
+                            ("easy-to-hard", ""),
+                            ("reverse", "-reverse"),
+                            ("random", "-random"),
+                        )
                     },
                     "overrides": PAPER_COMMON,
                 },
@@ -840,8 +935,8 @@ EXPERIMENTS: dict[str, Experiment] = {
                 Borrow(
                     "main",
                     "agent",
-                    {a: {"agent": a, "stream": "easy-to-hard"} for a in ("legion", "finetune")},
-                    (("stream", "easy-to-hard"),),
+                    {a: {"variant": a} for a in ("legion", "finetune")},
+                    (("variant", "legion"), ("variant", "finetune")),
                 ),
             ),
         ),
@@ -888,8 +983,10 @@ EXPERIMENTS: dict[str, Experiment] = {
             {
                 "cpu": {
                     "preset": CPU_PRESET,
-                    "grid": {"agent": ["legion", "finetune"], "seed": [0, 1, 2]},
+                    "grid": {"agent": ["legion"], "seed": [0, 1, 2]},
                     "overrides": [f"stream={STREAM}", "loops=2", *CPU_COMMON],
+                    "cut": "Cut to fit about 6 CPU-hours: LEGION only (the knowledge space's "
+                    "reuse is what the paper shows), three seeds.",
                 },
                 "paper": {
                     "preset": "paper",

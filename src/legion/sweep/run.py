@@ -4,8 +4,8 @@ The sweep folder holds ``spec.yaml`` (the spec as run), ``sweep.json`` (spec, ba
 machine), ``trials/NAME/`` (one ordinary run folder per cell, with ``trials/NAME.log``) and
 ``results/`` (each finished trial's ``summary.json`` as ``NAME.json``, its measurement
 records where the run wrote them (:data:`RECORDS`: ``NAME.diagnostics.csv``,
-``NAME.probe.csv``), and ``index.json``: every trial's settings, state and files) — the input
-of ``legion report``.
+``NAME.probe.csv``, ``NAME.knowledge.json``), and ``index.json``: every trial's settings, state
+and files) — the input of ``legion report``.
 """
 
 from __future__ import annotations
@@ -93,9 +93,15 @@ def run_sweep(
     return {"codes": codes, "index": index}
 
 
-#: A run's measurement records that are gathered beside its summary, where it wrote them
-#: (``diagnostics=true``: :mod:`legion.train.diagnostics`; LEGION's probe at every task end).
-RECORDS = ("diagnostics", "probe")
+#: A run's measurement records that are gathered beside its summary as ``NAME.KIND.EXT``,
+#: where it wrote them: kind -> file in the run folder (``diagnostics=true``:
+#: :mod:`legion.train.diagnostics`; LEGION's probe at every task end; LEGION's knowledge space
+#: at the end of every loop, :mod:`legion.agents.legion.record`).
+RECORDS = {
+    "diagnostics": "diagnostics.csv",
+    "probe": "probe.csv",
+    "knowledge": "knowledge/loops.json",
+}
 
 
 def gather(spec: SweepSpec, root: Path, trials: list[Trial]) -> dict[str, Any]:
@@ -116,10 +122,11 @@ def gather(spec: SweepSpec, root: Path, trials: list[Trial]) -> dict[str, Any]:
         if status.state == "done":
             shutil.copyfile(trial.out / "summary.json", out / f"{trial.name}.json")
             entry["summary"] = f"{trial.name}.json"
-            for kind in RECORDS:
-                if (trial.out / f"{kind}.csv").is_file():
-                    shutil.copyfile(trial.out / f"{kind}.csv", out / f"{trial.name}.{kind}.csv")
-                    entry.setdefault("records", {})[kind] = f"{trial.name}.{kind}.csv"
+            for kind, rel in RECORDS.items():
+                if (trial.out / rel).is_file():
+                    name = f"{trial.name}.{kind}{Path(rel).suffix}"
+                    shutil.copyfile(trial.out / rel, out / name)
+                    entry.setdefault("records", {})[kind] = name
         entries.append(entry)
     index = {"sweep": spec.name, "preset": spec.preset, "gathered": now(), "trials": entries}
     atomic_write_json(out / "index.json", index)

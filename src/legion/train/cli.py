@@ -55,7 +55,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides")
     p.add_argument(
-        "--preset", default="quick", help="paper, quick (default), table-stream or smoke"
+        "--preset", default="quick", help="paper, quick (default), cpu, table-stream or smoke"
     )
     p.add_argument("--agent", help="continual-learning method (see --list-agents)")
     p.add_argument(
