@@ -266,11 +266,11 @@ def test_loop_twice_reads_each_tasks_component_on_each_loop_from_the_gathered_re
 
 def test_a_recipe_cut_to_its_budget_says_so_in_its_plan_and_report():
     for name in ("orders", "loop-twice"):
-        cut = get_experiment(name).cut("cpu")
-        assert cut and cut.startswith("Cut to fit about 6 CPU-hours")
-        assert get_experiment(name).cut("paper") is None
+        note = get_experiment(name).budget("cpu")
+        assert note and note.startswith("Cut to fit about 6 CPU-hours")
+        assert get_experiment(name).budget("paper") is None
     proc = legion("reproduce", "loop-twice", "--scale", "cpu", "--plan")
-    assert get_experiment("loop-twice").cut("cpu") in proc.stdout
+    assert get_experiment("loop-twice").budget("cpu") in proc.stdout
 
 
 def test_continuity_compares_a_task_at_its_first_end_with_the_start_of_its_second_visit():

@@ -340,3 +340,28 @@ def test_gather_copies_each_record_a_finished_run_wrote_beside_its_summary(tmp_p
     assert "records" not in second and second["summary"] is None
     copied = json.loads((tmp_path / "results" / first["records"]["knowledge"]).read_text())
     assert copied == {"loops": [{"loop": 0}]}
+
+
+def test_a_grid_grown_by_seeds_or_variants_reopens_its_folder_and_keeps_its_trials(tmp_path):
+    from legion.sweep.run import prepare
+
+    root = tmp_path / "sweep"
+    small = spec_of({"seed": [0, 1]})
+    prepare(small, root, "local", log=quiet)
+    (root / "trials" / "seed-0").mkdir(parents=True)
+    lines = []
+    grown = spec_of({"seed": [0, 1, 2, 3]})
+    assert [t.name for t in prepare(grown, root, "local", log=lines.append)][-1] == "seed-3"
+    assert lines == [
+        f"{root / 'spec.yaml'}: the grid grows by 2 trial(s); its trials so far are kept"
+    ]
+    assert yaml.safe_load((root / "spec.yaml").read_text())["grid"]["seed"] == [0, 1, 2, 3]
+    assert (root / "trials" / "seed-0").is_dir()
+    with_variant = spec_of({"seed": [0]}, variants={"a": ["sac.lr=0.001"]})
+    assert not with_variant.extends(grown)  # its cells are named and set otherwise
+    for other in (
+        spec_of({"seed": [1, 2]}),  # seed 0's folder would be left out
+        parse_spec({"preset": "smoke", "grid": {"seed": [0, 1, 2, 3, 4]}, "overrides": []}),
+    ):
+        with pytest.raises(LegionError, match="another spec"):
+            prepare(other, root, "local", log=quiet)

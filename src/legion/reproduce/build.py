@@ -202,7 +202,7 @@ def build(
                 f"{spec.preset}){''.join(f'; with {t}' for t in lent)}; rebuilt with "
                 f"`{command}`.",
                 *missing,
-                *([cut] if (cut := experiment.cut(scale)) else []),
+                *([note] if (note := experiment.budget(scale)) else []),
                 *experiment.notes,
             ],
             tables=tables,

@@ -83,8 +83,8 @@ def _reproduce(args: argparse.Namespace) -> int:
         for r in rows:
             print(f"{r[0]:<{width}}  {r[1]:>12}  {r[2]:>12}  {r[3]}")
         print(total)
-        if cut := exp.cut(args.scale):
-            print(cut)
+        if note := exp.budget(args.scale):
+            print(note)
         return 0
     # the cells it shares with other experiments run in the lenders' sweeps (Borrow)
     parts = []

@@ -136,7 +136,8 @@ class Experiment:
     """What the paper reports, with where."""
     grids: dict[str, dict[str, Any]]
     """Per scale: the sweep's ``preset``, ``grid``, ``overrides`` and ``variants``, and
-    ``cut``: how the grid was cut down to the scale's budget (said in the report and plan)."""
+    ``budget``: how the grid was fitted to the scale's compute budget, or why not (said in the
+    report and the plan)."""
     tables: Callable[[list[Entry]], list[Table]]
     headline: Callable[[list[Entry], str], list[HeadlineRow]]
     reference: str | None = None
@@ -180,9 +181,10 @@ class Experiment:
             },
         )
 
-    def cut(self, scale: str) -> str | None:
-        """How the grid at ``scale`` was cut down to its compute budget, if it was."""
-        return self.grids.get(scale, {}).get("cut")
+    def budget(self, scale: str) -> str | None:
+        """How the grid at ``scale`` was fitted to its compute budget (or why it was not),
+        where the recipe says."""
+        return self.grids.get(scale, {}).get("budget")
 
     def seeds(self, scale: str) -> list[str]:
         """The seeds of the sweep at ``scale`` (as the grid's setting text)."""
@@ -881,6 +883,8 @@ EXPERIMENTS: dict[str, Experiment] = {
                     "preset": CPU_PRESET,
                     "grid": {"agent": LIFELONG, "seed": [0, 1, 2, 3, 4]},
                     "overrides": [f"stream={STREAM}", *OBSERVE, *CPU_COMMON],
+                    "budget": "Not cut to 6 CPU-hours: a headline comparison takes five seeds "
+                    "of each method. Run in parts (--only agent=... --only seed=...).",
                 },
                 "paper": {
                     "preset": "paper",
@@ -910,7 +914,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                         "legion-random": ["agent=legion", f"stream={RANDOM}"],
                     },
                     "overrides": CPU_COMMON,
-                    "cut": "Cut to fit about 6 CPU-hours: fine-tuning runs the easy-to-hard "
+                    "budget": "Cut to fit about 6 CPU-hours: fine-tuning runs the easy-to-hard "
                     "order only (main's trials); LEGION runs all three orders, three seeds.",
                 },
                 "paper": {
@@ -985,7 +989,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                     "preset": CPU_PRESET,
                     "grid": {"agent": ["legion"], "seed": [0, 1, 2]},
                     "overrides": [f"stream={STREAM}", "loops=2", *CPU_COMMON],
-                    "cut": "Cut to fit about 6 CPU-hours: LEGION only (the knowledge space's "
+                    "budget": "Cut to fit about 6 CPU-hours: LEGION only (the knowledge space's "
                     "reuse is what the paper shows), three seeds.",
                 },
                 "paper": {
@@ -1010,6 +1014,8 @@ EXPERIMENTS: dict[str, Experiment] = {
                     "grid": {"seed": [0, 1, 2]},
                     "variants": ABLATIONS,
                     "overrides": ["agent=legion", f"stream={STREAM}", *CPU_COMMON],
+                    "budget": "Not cut to 6 CPU-hours: four ablations on three seeds, each "
+                    "paired with main's full LEGION, is the least the comparison needs.",
                 },
                 "paper": {
                     "preset": "paper",
@@ -1034,9 +1040,12 @@ EXPERIMENTS: dict[str, Experiment] = {
             {
                 "cpu": {
                     "preset": CPU_PRESET,
-                    "grid": {"seed": [0, 1, 2]},
+                    "grid": {"seed": [0, 1, 2, 3, 4]},
                     "variants": REMEDIES,
                     "overrides": [f"stream={STREAM}", *OBSERVE, *CPU_COMMON],
+                    "budget": "Not cut to 6 CPU-hours: the goal is judged on five seeds. Run "
+                    "in parts: each variant on seeds 0-2 first (--only seed=0,1,2), then the "
+                    "best one and the references on seeds 3-4.",
                 },
                 "paper": {
                     "preset": "paper",

@@ -26,18 +26,26 @@ from legion.sweep.trials import status_table, trial_status
 from legion.train.provenance import cpu_model, git_state, now
 
 
-def prepare(spec: SweepSpec, root: Path, backend: str) -> list[Trial]:
-    """Create (or reopen) the sweep folder; a folder of another spec is refused."""
+def prepare(spec: SweepSpec, root: Path, backend: str, log=print) -> list[Trial]:
+    """Create (or reopen) the sweep folder. A spec that only grows the folder's grid (more
+    seeds, another variant: :meth:`SweepSpec.extends`) replaces it in ``spec.yaml``; a folder
+    of another spec is refused."""
     root.mkdir(parents=True, exist_ok=True)
     spec_file = root / "spec.yaml"
-    if spec_file.exists():
-        old = parse_spec(yaml.safe_load(spec_file.read_text()), str(spec_file))
-        if old.to_dict() != spec.to_dict():
+    old = (
+        parse_spec(yaml.safe_load(spec_file.read_text()), str(spec_file))
+        if spec_file.exists()
+        else None
+    )
+    if old is not None and old.to_dict() != spec.to_dict():
+        if not spec.extends(old):
             raise LegionError(
-                f"{root} holds a sweep of another spec ({spec_file}); use a new --out folder "
-                "or the same spec"
+                f"{root} holds a sweep of another spec ({spec_file}); use a new --out "
+                "folder, the same spec, or one that only adds cells to its grid"
             )
-    else:
+        added = len(spec.trials(root)) - len(old.trials(root))
+        log(f"{spec_file}: the grid grows by {added} trial(s); its trials so far are kept")
+    if old is None or old.to_dict() != spec.to_dict():
         atomic_write_text(spec_file, yaml.safe_dump(spec.to_dict(), sort_keys=False))
     record = {
         "spec": spec.to_dict(),
@@ -64,7 +72,7 @@ def run_sweep(
     start, every ``every_s`` seconds while trials run, and at the end; then gather every
     finished trial of the sweep, selected or not."""
     table = table or log
-    trials = prepare(spec, root, backend.name)
+    trials = prepare(spec, root, backend.name, log)
     chosen = select(trials, only or {})
     part = f" ({len(chosen)} selected by --only)" if only else ""
     log(f"sweep {spec.name}: {len(trials)} trials{part} on {backend.name}, folder {root}")

@@ -99,6 +99,16 @@ class SweepSpec:
             raise LegionError("two cells of the grid have the same name; make the values distinct")
         return out
 
+    def extends(self, old: SweepSpec) -> bool:
+        """Whether this spec holds every cell of ``old`` with the same settings, under the same
+        preset, overrides and resources: ``old``'s grid grown by new values (more seeds,
+        another variant), so that ``old``'s trial folders mean the same under this one."""
+        same = (self.preset, self.overrides, self.threads, self.gpus)
+        if same != (old.preset, old.overrides, old.threads, old.gpus):
+            return False
+        mine = {t.name: t.overrides() for t in self.trials(Path("."))}
+        return all(mine.get(t.name) == t.overrides() for t in old.trials(Path(".")))
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "name": self.name,
