@@ -162,6 +162,21 @@ def test_a_sweep_on_a_local_ray_instance_runs_and_gathers(tmp_path):
     assert [e["state"] for e in index["trials"]] == ["done", "done"]
 
 
+def test_a_local_ray_instance_runs_its_trials_at_normal_priority():
+    """Ray's default worker niceness (15) would starve a trial beside other work."""
+    import os
+
+    import ray
+
+    backend = RayBackend()
+    backend.connect()
+    try:
+        niceness = ray.get(ray.remote(lambda: os.nice(0)).remote())
+    finally:
+        ray.shutdown()
+    assert niceness == os.nice(0)
+
+
 @pytest.mark.slow
 def test_ray_retries_resume_a_trial_that_keeps_crashing(tmp_path, monkeypatch):
     """Each attempt dies at its own 2nd checkpoint; every retry resumes from the last one,

@@ -1078,6 +1078,9 @@ EXPERIMENTS: dict[str, Experiment] = {
                     "preset": CPU_PRESET,
                     "grid": {"agent": ["legion", "mtsac", "film", "care"], "seed": [0, 1, 2, 3, 4]},
                     "overrides": ["mode=multitask", f"stream={STREAM}", *CPU_COMMON],
+                    "budget": "Not cut to 6 CPU-hours: MT-SAC is the reference of every "
+                    "lifelong method and takes five seeds. Run in parts: MT-SAC and LEGION "
+                    "first (--only agent=mtsac,legion).",
                 },
                 "paper": {
                     "preset": "paper",

@@ -97,24 +97,35 @@ class RayBackend:
     def __init__(self, address: str | None = None, retries: int = 2) -> None:
         self.address, self.retries = address, retries
 
+    def connect(self) -> None:
+        """Join the cluster at :attr:`address`, or start a local instance on 127.0.0.1 sized
+        to this machine. Ray starts its workers at niceness 15 by default, so that a trial
+        beside any other work on the machine would get a small share of a core (measured: a
+        trial's ``import torch`` 66 s instead of 3 s beside two training runs); the local
+        instance runs them at 0, like the local backend's. A cluster's own ``ray start``
+        takes ``RAY_worker_niceness=0`` in its environment for the same (docs/sweeps.md)."""
+        import ray
+
+        if self.address is None:
+            ray.init(
+                address="local",
+                num_cpus=os.cpu_count(),
+                include_dashboard=False,
+                log_to_driver=False,
+                _node_ip_address="127.0.0.1",
+                _system_config={"worker_niceness": 0},
+            )
+        else:
+            ray.init(address=self.address, log_to_driver=False)
+
     def run(self, spec: SweepSpec, trials: list[Trial], on_event: Events) -> dict[str, int]:
         try:
             import ray
         except ImportError:
             raise LegionError("the ray backend needs ray (pip install ray==2.61.0)") from None
-        local = self.address is None
         started = not ray.is_initialized()
         if started:
-            if local:
-                ray.init(
-                    address="local",
-                    num_cpus=os.cpu_count(),
-                    include_dashboard=False,
-                    log_to_driver=False,
-                    _node_ip_address="127.0.0.1",
-                )
-            else:
-                ray.init(address=self.address, log_to_driver=False)
+            self.connect()
         try:
             task = ray.remote(_ray_trial).options(
                 num_cpus=spec.threads,
