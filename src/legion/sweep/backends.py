@@ -100,9 +100,8 @@ class RayBackend:
     def connect(self) -> None:
         """Join the cluster at :attr:`address`, or start a local instance on 127.0.0.1 sized
         to this machine. Ray starts its workers at niceness 15 by default, so that a trial
-        beside any other work on the machine would get a small share of a core (measured: a
-        trial's ``import torch`` 66 s instead of 3 s beside two training runs); the local
-        instance runs them at 0, like the local backend's. A cluster's own ``ray start``
+        beside any other work on the machine would get only a small share of a core; the
+        local instance runs them at 0, like the local backend's trials. A cluster's own ``ray start``
         takes ``RAY_worker_niceness=0`` in its environment for the same (docs/sweeps.md)."""
         import ray
 
