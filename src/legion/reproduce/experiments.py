@@ -594,25 +594,14 @@ def _loop_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
         )
     ]
     known = [e for e in legion if len(loop_knowledge(e)) >= 2]
-    if known:
-        reused = ci([components_reused(e) for e in known])
-        added = ci([components_added(e) for e in known])
-        rows += [
-            HeadlineRow(
-                "loop-twice",
-                "LEGION tasks in their loop-1 component",
-                "1.00 (Fig. 3f)",
-                ours(reused, len(known)),
-                verdict(1.0, reused, scale),
-            ),
-            HeadlineRow(
-                "loop-twice",
-                "LEGION components added by loop 2",
-                "0 (Fig. 3f)",
-                ours(added, len(known)),
-                verdict(0.0, added, scale),
-            ),
-        ]
+    for quantity, paper, value, measure in (
+        ("LEGION tasks in their loop-1 component", "1.00 (Fig. 3f)", 1.0, components_reused),
+        ("LEGION components added by loop 2", "0 (Fig. 3f)", 0.0, components_added),
+    ):
+        if known:
+            est = ci([measure(e) for e in known])
+            judged = verdict(value, est, scale)
+            rows.append(HeadlineRow("loop-twice", quantity, paper, ours(est, len(known)), judged))
     return rows
 
 

@@ -101,8 +101,9 @@ class RayBackend:
         """Join the cluster at :attr:`address`, or start a local instance on 127.0.0.1 sized
         to this machine. Ray starts its workers at niceness 15 by default, so that a trial
         beside any other work on the machine would get only a small share of a core; the
-        local instance runs them at 0, like the local backend's trials. A cluster's own ``ray start``
-        takes ``RAY_worker_niceness=0`` in its environment for the same (docs/sweeps.md)."""
+        local instance runs them at 0, like the local backend's trials. A cluster's own
+        ``ray start`` takes ``RAY_worker_niceness=0`` in its environment for the same
+        (docs/sweeps.md)."""
         import ray
 
         if self.address is None:
