@@ -843,6 +843,9 @@ def _long_horizon_headline(entries: list[Entry], scale: str) -> list[HeadlineRow
 
 STREAM = ",".join(CPU_TASKS)
 REVERSE = ",".join(CPU_TASKS[::-1])
+#: fewshot's tasks at the cpu scale: the cpu stream's and handle-press, all learned to about
+#: 0.8 within 50k steps by the CPU learner (docs/training.md's stream screen).
+FEWSHOT_CPU = ",".join((*CPU_TASKS, "handle-press"))
 RANDOM = ",".join((CPU_TASKS[1], CPU_TASKS[0], *CPU_TASKS[2:]))
 CPU_COMMON = ["tensorboard=false"]
 PAPER_COMMON = ["tensorboard=false"]
@@ -944,13 +947,18 @@ EXPERIMENTS: dict[str, Experiment] = {
                     "preset": CPU_PRESET,
                     "grid": {"agent": ["legion", "finetune", "perfect-memory"], "seed": [0, 1, 2]},
                     "overrides": [
-                        "stream=few-shot",
+                        f"stream={FEWSHOT_CPU}",
                         "loops=3",
                         "steps_per_task=10000",
                         "replay.policy=fifo",
                         "replay.capacity_tasks=3",
                         *CPU_COMMON,
                     ],
+                    "budget": "Five tasks the CPU learner learns within 50k steps (the cpu "
+                    "stream's four and handle-press; docs/training.md, 'The CPU stream') "
+                    "instead of the paper's few-shot stream, whose push is not learned in "
+                    "this budget; 10k steps a visit, so a task is only partly learned at its "
+                    "first exposure.",
                 },
                 "paper": {
                     "preset": "paper",
