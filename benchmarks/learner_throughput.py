@@ -4,7 +4,8 @@ Prints, for the given network sizes and batch sizes, in one run on one machine:
 
 * the machine's measured matrix-multiply peak (fp32 and bf16, 2048² GEMM);
 * updates/s of LEGION's SAC update, fp32 and bf16 autocast, its FLOPs and the fraction of the
-  measured peak it reaches;
+  measured peak it reaches (``bf16``: with the weight copies made once per update,
+  ``sac.bf16_weight_copies``; ``bf16-casts``: with autocast's own casts only);
 * end-to-end env steps/s of the lifelong training loop at one update per env step;
 * the same loop in Stable-Baselines3 (``pip install stable-baselines3==2.9.2``; skipped with a
   note when it is not installed) with the same network sizes and batch size;
@@ -110,6 +111,7 @@ def legion_env_steps_per_s(
         f"sac.style={cfg.style}",
         f"sac.batch_size={cfg.batch_size}",
         f"sac.bf16={cfg.bf16}",
+        f"sac.bf16_weight_copies={cfg.bf16_weight_copies}",
         f"sac.compile={cfg.compile}",
         f"device={device}",
         *extra,
@@ -177,7 +179,9 @@ def main() -> None:
         default=["auto"],
         help="replay.gather values of the end-to-end loop (host, device: legion.replay.device)",
     )
-    ap.add_argument("--precisions", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
+    ap.add_argument(
+        "--precisions", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16", "bf16-casts"]
+    )
     ap.add_argument(
         "--compiles",
         nargs="+",
@@ -210,8 +214,9 @@ def main() -> None:
     for batch, precision, compile_mode in itertools.product(
         args.batches, args.precisions, args.compiles
     ):
-        bf16 = precision == "bf16"
+        bf16 = precision != "fp32"
         cfg = SACConfig(
+            bf16_weight_copies=precision == "bf16",
             hidden=args.hidden,
             layers=args.layers,
             style=args.style,

@@ -5,8 +5,9 @@ import math
 import pytest
 import torch
 from torch import nn
+from torch.utils._python_dispatch import TorchDispatchMode
 
-from legion.agents.networks import EnsembleLayerNorm, EnsembleLinear, EnsembleMLP
+from legion.agents.networks import EnsembleLayerNorm, EnsembleLinear, EnsembleMLP, weight_copies
 from legion.agents.sac import SAC, SACConfig
 from sactools import batch, grads_of
 
@@ -112,6 +113,67 @@ def test_bf16_autocast_runs():
     stats = sac.update(batch(n_tasks=1))
     assert torch.isfinite(stats).all()
     assert sac.critic.net[0].weight.dtype == torch.float32  # master weights stay fp32
+
+
+class _CountCasts(TorchDispatchMode):
+    """Counts the casts of float32 tensors of the given shapes to bfloat16."""
+
+    def __init__(self, shapes):
+        super().__init__()
+        self.shapes, self.n = {tuple(s) for s in shapes}, 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if func is torch.ops.aten._to_copy.default and kwargs.get("dtype") == torch.bfloat16:
+            self.n += args[0].dtype == torch.float32 and tuple(args[0].shape) in self.shapes
+        return func(*args, **kwargs)
+
+
+@pytest.mark.parametrize("style", ["paper", "simba", "layernorm"])
+def test_bf16_weight_copies_give_autocasts_numbers(style):
+    """Casting each weight once per update and reusing the copy (the critics' frozen pass
+    included) gives the same statistics and parameters as autocast's casts, bit for bit."""
+    runs = {}
+    for copies in (True, False):
+        torch.manual_seed(0)
+        cfg = SACConfig(hidden=32, layers=2, style=style, bf16=True, bf16_weight_copies=copies)
+        sac = SAC(12, 4, 3, 2, cfg)
+        ctx = torch.randn(32, 3, generator=torch.Generator().manual_seed(1))
+        stats = [sac.update(batch(seed=i), ctx, ctx) for i in range(6)]
+        runs[copies] = (torch.stack(stats), [p.detach().clone() for p in sac.parameters()])
+    assert torch.equal(runs[True][0], runs[False][0])
+    assert all(torch.equal(a, b) for a, b in zip(runs[True][1], runs[False][1]))
+
+
+def test_bf16_weight_copies_cast_each_weight_once_per_update():
+    def shapes(net):
+        return [m.weight.shape for m in net.modules() if isinstance(m, EnsembleLinear)]
+
+    counts = {}
+    for copies in (True, False):
+        torch.manual_seed(0)
+        sac = SAC(12, 4, 0, 2, SACConfig(hidden=32, bf16=True, bf16_weight_copies=copies))
+        sac.update(batch())
+        with _CountCasts(shapes(sac.critic)) as count:
+            sac.losses(batch())  # the forward passes of one update
+        counts[copies] = count.n
+    layers = len(shapes(sac.critic))
+    # online critics once (copies) or twice (the frozen pass in the actor loss), targets once
+    assert counts == {True: 2 * layers, False: 3 * layers}
+
+
+def test_a_weight_copy_is_made_again_after_the_weight_changes():
+    torch.manual_seed(0)
+    lin, x = EnsembleLinear(2, 8, 4), torch.randn(2, 5, 8)
+    with torch.autocast("cpu", dtype=torch.bfloat16), weight_copies():
+        before = lin(x)
+        with torch.no_grad():
+            lin.weight.add_(1.0)
+        after = lin(x)
+        with weight_copies(False):
+            plain = lin(x)
+    torch.testing.assert_close(after, plain, rtol=0, atol=0)
+    assert not torch.equal(before, after)
 
 
 def test_an_unknown_compile_mode_is_refused():

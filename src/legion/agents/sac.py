@@ -40,7 +40,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -55,6 +55,7 @@ from legion.agents.networks import (
     RunningNorm,
     mlp_flops,
     reset_parameters,
+    weight_copies,
 )
 
 if TYPE_CHECKING:
@@ -105,6 +106,11 @@ class SACConfig:
     """Upper bound of the actor's log standard deviation."""
     bf16: bool = False
     """Run forward and backward passes under bfloat16 autocast (AVX512-BF16/AMX CPUs, GPUs)."""
+    bf16_weight_copies: bool = True
+    """With ``bf16``: each linear layer keeps a bfloat16 copy of its weight, made again only
+    when the weight changes, once per optimiser step (``networks.weight_copies``); False:
+    autocast casts at every use its cache misses (each update: the critics' frozen pass in
+    the actor loss). The same numbers either way; eager only (compiled graphs fuse casts)."""
     normalize_obs: bool = True
     """Map observation positions from the robot's workspace onto [-1, 1] (a fixed map)."""
     running_obs_norm: bool = False
@@ -119,6 +125,12 @@ class SACConfig:
     compile: str = "off"
     """The update's losses and backward through :func:`torch.compile`: one of
     :data:`COMPILE_MODES` ('reduce-overhead' also captures CUDA graphs on a GPU)."""
+
+
+@contextlib.contextmanager
+def _with_weight_copies(cast: torch.autocast) -> Iterator[None]:
+    with cast, weight_copies():
+        yield
 
 
 class SAC:
@@ -312,8 +324,12 @@ class SAC:
             a = torch.tanh(self._dist(x)[0]) if deterministic else self.sample_action(x)[0]
         return a.float()
 
-    def _autocast(self):
-        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.bf16)
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        cfg = self.cfg
+        cast = torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
+        if cfg.bf16 and cfg.bf16_weight_copies and cfg.compile == "off":
+            return _with_weight_copies(cast)
+        return cast  # what torch.compile traces: autocast alone
 
     # ------------------------------------------------------------------ update
 
