@@ -144,8 +144,9 @@ def test_borrowed_trials_are_read_from_the_lenders_results_as_the_borrowers_vari
         ("legion+clone", 1),
     ]
     assert [e.settings.get("from") for e in entries] == ["main"] * 6 + [None] * 2
-    method, paired = exp.tables(entries)
+    method, goal, paired = exp.tables(entries)
     assert [r[0] for r in method.rows] == ["legion", "finetune", "legion+clone"]
+    assert goal.title == "The goal: LEGION's best variant"
     by_name = {r[0]: r for r in paired.rows}
     # the stand-in is legion's own summaries: paired on the two shared seeds, exactly zero
     assert by_name["legion+clone"][1] == "2" and by_name["legion+clone"][3] == "inside the noise"
@@ -191,6 +192,38 @@ def test_the_verdict_at_the_paper_scale_asks_whether_the_paper_lies_in_the_inter
         for e in entries
     ]
     assert exp.headline(low, "paper")[0].verdict == "not reproduced"
+
+
+def test_the_remedies_goal_table_judges_each_criterion_of_the_best_variant():
+    def entry(variant: str, seed: int, final: float, forgetting: float) -> Entry:
+        metrics = {"final_average_success": final, "loops": [{"mean_forgetting": forgetting}]}
+        config = {"config": {"seed": seed, "agent": variant.split("+")[0]}}
+        return Entry(
+            {"variant": variant, "seed": str(seed)}, {"metrics": metrics, "config": config}
+        )
+
+    seeds = range(5)
+    entries = [
+        *(entry("legion", s, 0.70, 0.10) for s in seeds),
+        *(entry("legion+clone", s, 0.85 + 0.01 * s, 0.02) for s in seeds),  # the best
+        *(entry("packnet", s, 0.70 + 0.01 * s, 0.0) for s in seeds),  # 0.15 below, every seed
+        *(entry("perfect-memory", s, [0.95, 0.60, 0.95, 0.60, 0.95][s], 0.1) for s in seeds),
+        *(entry("finetune", s, 0.25, 0.40) for s in seeds),
+    ]
+    goal = next(t for t in get_experiment("remedies").tables(entries) if "goal" in t.title)
+    rows = {r[0]: r for r in goal.rows}
+    assert rows["P(T) of legion+clone"][1:] == ["≥ 0.80", "0.87 [0.86, 0.88], 5 seeds", "met"]
+    assert rows["forgetting of legion+clone"][3] == "met"
+    assert rows["legion+clone − packnet, paired"][2] == "0.15, 5 seeds"  # the same in every seed
+    assert rows["legion+clone − packnet, paired"][3] == "met"
+    # above perfect memory on average (+0.06), not in every seed: 0 is in the interval
+    pm = rows["legion+clone − perfect-memory, paired"]
+    assert pm[2].startswith("0.06 [") and pm[3] == "not met (0 is in the interval)"
+    assert rows["fine-tuning's forgetting"][3] == "not met (by 0.10)"
+    assert "provisional" not in goal.note
+    fewer = [e for e in entries if not (e.settings["variant"] == "packnet" and e.seed == 4)]
+    goal = next(t for t in get_experiment("remedies").tables(fewer) if "goal" in t.title)
+    assert "as few as 4, so they are provisional" in goal.note
 
 
 def test_orders_are_named_from_the_stream():

@@ -256,6 +256,11 @@ def paired(a: list[Entry], b: list[Entry], value: Callable[[Entry], float]):
     return paired_difference([sa[s] for s in seeds], [sb[s] for s in seeds], reps=REPS), seeds
 
 
+def forgetting(e: Entry) -> float:
+    """A run's average forgetting (eq. (2)) on the last loop of its stream."""
+    return e.loop_metric("mean_forgetting")
+
+
 def ours(estimate, seeds: int, digits: int = 2) -> str:
     """A headline's measurement: mean [95 % interval] and how many seeds are behind it."""
     return f"{fmt_ci(estimate, digits)}, {seeds} seed{'s' if seeds != 1 else ''}"
@@ -280,7 +285,7 @@ def _method_table(title: str, groups: dict[str, list[Entry]], note: str) -> Tabl
                 name,
                 str(len(es)),
                 fmt_ci(ci([e.final for e in es])),
-                fmt_ci(ci([e.loop_metric("mean_forgetting") for e in es])),
+                fmt_ci(ci([forgetting(e) for e in es])),
                 fmt_ci(ci([e.loop_metric("mean_forward_transfer") for e in es])),
             ]
         )
@@ -350,7 +355,7 @@ def _main_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
     if not legion:
         return []
     final = ci([e.final for e in legion])
-    forget = ci([e.loop_metric("mean_forgetting") for e in legion])
+    forget = ci([forgetting(e) for e in legion])
     n = len(legion)
     return [
         HeadlineRow("main", "LEGION P(T)", "0.84", ours(final, n), verdict(0.84, final, scale)),
@@ -680,6 +685,83 @@ REMEDIES = {
 REMEDY_REFERENCES = ("legion", "packnet", "perfect-memory", "finetune")
 
 
+#: The remedies' goal: LEGION's best variant over this many seeds reaches a P(T) of at least
+#: GOAL_FINAL and forgets at most GOAL_FORGETTING, above PackNet and perfect memory paired
+#: (the interval excluding 0), while fine-tuning forgets at least GOAL_FINETUNE_FORGETTING.
+GOAL_SEEDS, GOAL_FINAL, GOAL_FORGETTING, GOAL_FINETUNE_FORGETTING = 5, 0.8, 0.05, 0.5
+
+
+def best_variant(groups: dict[str, list[Entry]]) -> str | None:
+    """The LEGION variant (the paper's included) with the highest mean P(T) over its seeds."""
+    legion = [k for k in groups if k.startswith("legion")]
+    return max(legion, key=lambda k: np.mean([e.final for e in groups[k]])) if legion else None
+
+
+def _remedy_goal_table(groups: dict[str, list[Entry]]) -> Table | None:
+    """Each criterion of the goal, its target, what the runs measured, and whether it is met
+    (a mean against its threshold; a paired difference by its whole interval)."""
+    best = best_variant(groups)
+    if best is None:
+        return None
+    es = groups[best]
+    rows = []
+
+    def threshold(name: str, target: str, est, n: int, ok: bool, gap: float) -> None:
+        met = "met" if ok else f"not met (by {abs(gap):.2f})"
+        rows.append([name, target, ours(est, n), met])
+
+    final, forget = ci([e.final for e in es]), ci([forgetting(e) for e in es])
+    threshold(
+        f"P(T) of {best}",
+        f"≥ {GOAL_FINAL:.2f}",
+        final,
+        len(es),
+        float(final.mean) >= GOAL_FINAL,
+        GOAL_FINAL - float(final.mean),
+    )
+    threshold(
+        f"forgetting of {best}",
+        f"≤ {GOAL_FORGETTING:.2f}",
+        forget,
+        len(es),
+        float(forget.mean) <= GOAL_FORGETTING,
+        float(forget.mean) - GOAL_FORGETTING,
+    )
+    for ref in ("packnet", "perfect-memory"):
+        if ref not in groups or ref == best:
+            continue
+        d, seeds = paired(es, groups[ref], lambda e: e.final)
+        if d is None:
+            continue
+        above = float(d.ci_low) > 0.0
+        met = "met" if above else "not met (0 is in the interval)"
+        rows.append([f"{best} − {ref}, paired", "interval above 0", ours(d, len(seeds)), met])
+    if "finetune" in groups:
+        ft = groups["finetune"]
+        f = ci([forgetting(e) for e in ft])
+        threshold(
+            "fine-tuning's forgetting",
+            f"≥ {GOAL_FINETUNE_FORGETTING:.2f}",
+            f,
+            len(ft),
+            float(f.mean) >= GOAL_FINETUNE_FORGETTING,
+            GOAL_FINETUNE_FORGETTING - float(f.mean),
+        )
+    few = min([len(es), *(len(groups[r]) for r in REMEDY_REFERENCES if r in groups)])
+    note = (
+        f"The goal is judged on {GOAL_SEEDS} seeds; "
+        + (
+            f"these rows rest on as few as {few}, so they are provisional. "
+            if few < GOAL_SEEDS
+            else ""
+        )
+        + f"{best} is the LEGION variant with the highest mean P(T). Means over seeds with 95 % "
+        "bootstrap intervals; a paired difference is over the seeds both methods have."
+    )
+    header = ["criterion", "target", "measured", "verdict"]
+    return Table("The goal: LEGION's best variant", header, rows, note)
+
+
 def _remedy_tables(entries: list[Entry]) -> list[Table]:
     groups = by(entries, variant_of)
     note = (
@@ -687,31 +769,31 @@ def _remedy_tables(entries: list[Entry]) -> list[Table]:
         "error, action drift, gradient cosines) and probe.csv at every task end."
     )
     out = [_method_table("LEGION's remedies and the baselines", groups, note)]
+    goal = _remedy_goal_table(groups)
     p = _paired_table("Paired against the paper's LEGION", groups, "legion")
-    return out + ([p] if p else []) + _mechanism_tables(groups)
+    return out + ([goal] if goal else []) + ([p] if p else []) + _mechanism_tables(groups)
 
 
 def _remedy_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
     groups = by(entries, variant_of)
-    legion = {k: v for k, v in groups.items() if k.startswith("legion")}
-    if not legion:
+    best = best_variant(groups)
+    if best is None:
         return []
-    best = max(legion, key=lambda k: np.mean([e.final for e in legion[k]]))
-    final = ci([e.final for e in legion[best]])
-    forget = ci([e.loop_metric("mean_forgetting") for e in legion[best]])
+    es = groups[best]
+    final, forget = ci([e.final for e in es]), ci([forgetting(e) for e in es])
     return [
         HeadlineRow(
             "remedies",
             f"best variant ({best}) P(T)",
             "0.84",
-            ours(final, len(legion[best])),
+            ours(final, len(es)),
             verdict(0.84, final, scale),
         ),
         HeadlineRow(
             "remedies",
             f"best variant ({best}) forgetting",
             "0.00",
-            ours(forget, len(legion[best])),
+            ours(forget, len(es)),
             verdict(0.0, forget, scale),
         ),
     ]
