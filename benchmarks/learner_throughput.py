@@ -19,6 +19,7 @@ Prints, for the given network sizes and batch sizes, in one run on one machine:
     python benchmarks/learner_throughput.py [--hidden 300 --layers 4] [--batches 128 512]
         [--device cuda] [--gathers host device] [--compiles off default reduce-overhead]
     python benchmarks/learner_throughput.py --recipes plain layernorm simba crossq utd2-resets
+    python benchmarks/learner_throughput.py --updates-only --precisions fp32 bf16 bf16-casts
 """
 
 from __future__ import annotations
@@ -44,10 +45,12 @@ def sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def gemm_peak(dtype: torch.dtype, device: str = "cpu", n: int = 2048, repeats: int = 5) -> float:
+def gemm_peak(dtype: torch.dtype, device: str = "cpu", n: int = 2048, repeats: int = 10) -> float:
+    """The fastest of ``repeats`` n×n matrix products, in GFLOP/s (after three warm ones)."""
     a = torch.randn(n, n).to(device=device, dtype=dtype)
     b = torch.randn(n, n).to(device=device, dtype=dtype)
-    a @ b
+    for _ in range(3):
+        a @ b
     sync(device)
     times = []
     for _ in range(repeats):
@@ -189,6 +192,9 @@ def main() -> None:
         choices=list(COMPILE_MODES),
         help="sac.compile values (torch.compile modes; reduce-overhead: CUDA graphs)",
     )
+    ap.add_argument(
+        "--updates-only", action="store_true", help="time the update alone (no loop, no SB3)"
+    )
     ap.add_argument("--recipes", nargs="+", help="compare these recipes instead")
     ap.add_argument("--sizes", nargs="+", default=["quick", "paper"], help="with --recipes")
     args = ap.parse_args()
@@ -201,45 +207,65 @@ def main() -> None:
     if dev == "cpu" and args.compiles != ["off"]:
         # compile in this process: a pool of compile workers would share the measured cores
         torch._inductor.config.compile_threads = 1
-    p32, p16 = gemm_peak(torch.float32, dev), gemm_peak(torch.bfloat16, dev)
-    where = torch.cuda.get_device_name() if dev.startswith("cuda") else f"threads {threads}"
-    print(f"{where}; measured GEMM peak: fp32 {p32:.0f} GFLOP/s, bf16 {p16:.0f} GFLOP/s")
-    print()
-    head = (
-        f"{'batch':>6} {'precision':>9} {'compile':>15} {'updates/s':>10} {'GFLOP/upd':>10} "
-        f"{'GFLOP/s':>8} {'% peak':>7} {'gather':>7} {'LEGION env-steps/s':>19} "
-        f"{'SB3 env-steps/s':>16} {'ratio':>6}"
-    )
-    print(head)
+    configs = {}
     for batch, precision, compile_mode in itertools.product(
         args.batches, args.precisions, args.compiles
     ):
-        bf16 = precision != "fp32"
-        cfg = SACConfig(
-            bf16_weight_copies=precision == "bf16",
+        if compile_mode != "off" and precision == "bf16-casts":
+            continue  # a compiled update has no weight copies: the same as bf16
+        configs[batch, precision, compile_mode] = SACConfig(
             hidden=args.hidden,
             layers=args.layers,
             style=args.style,
             batch_size=batch,
-            bf16=bf16,
+            bf16=precision != "fp32",
+            bf16_weight_copies=precision == "bf16",
             compile=compile_mode,
         )
-        ups = statistics.median(updates_per_s(cfg, args.seconds, dev) for _ in range(args.repeats))
+    # the peaks before and after, the configurations in turn in every round: a drift of the
+    # machine's speed during the run shows in every configuration alike
+    peaks = [(gemm_peak(torch.float32, dev), gemm_peak(torch.bfloat16, dev))]
+    rounds: dict[tuple, list[float]] = {key: [] for key in configs}
+    for _ in range(args.repeats):
+        for key, cfg in configs.items():
+            rounds[key].append(updates_per_s(cfg, args.seconds, dev))
+    peaks.append((gemm_peak(torch.float32, dev), gemm_peak(torch.bfloat16, dev)))
+    p32, p16 = (max(p[i] for p in peaks) for i in (0, 1))
+    where = torch.cuda.get_device_name() if dev.startswith("cuda") else f"threads {threads}"
+    print(
+        f"{where}; measured GEMM peak (the higher of before and after): fp32 {p32:.0f} "
+        f"GFLOP/s ({peaks[0][0]:.0f} / {peaks[1][0]:.0f}), bf16 {p16:.0f} GFLOP/s "
+        f"({peaks[0][1]:.0f} / {peaks[1][1]:.0f})"
+    )
+    print()
+    head = (
+        f"{'batch':>6} {'precision':>10} {'compile':>15} {'updates/s':>10} {'GFLOP/upd':>10} "
+        f"{'GFLOP/s':>8} {'% peak':>7} {'gather':>7} {'LEGION env-steps/s':>19} "
+        f"{'SB3 env-steps/s':>16} {'ratio':>6}"
+    )
+    print(head)
+    for (batch, precision, compile_mode), cfg in configs.items():
+        bf16 = cfg.bf16
+        ups = statistics.median(rounds[batch, precision, compile_mode])
         flops = SAC(12, 4, 0, 10, cfg).update_flops(batch) / 1e9
         peak = p16 if bf16 else p32
         eager_fp32 = not bf16 and compile_mode == "off"
-        sb3 = sb3_env_steps_per_s(cfg, args.steps) if eager_fp32 and dev == "cpu" else None
+        with_sb3 = eager_fp32 and dev == "cpu" and not args.updates_only
+        sb3 = sb3_env_steps_per_s(cfg, args.steps) if with_sb3 else None
         sb3_txt = f"{sb3:16.1f}" if sb3 else f"{'-':>16}"
-        for gather in args.gathers:
-            e2e = statistics.median(
-                legion_env_steps_per_s(cfg, args.steps, dev, (f"replay.gather={gather}",))
-                for _ in range(args.repeats)
-            )
-            ratio = f"{e2e / sb3:6.2f}" if sb3 else f"{'-':>6}"
+        for gather in ["-"] if args.updates_only else args.gathers:
+            e2e = None
+            if not args.updates_only:
+                e2e = statistics.median(
+                    legion_env_steps_per_s(cfg, args.steps, dev, (f"replay.gather={gather}",))
+                    for _ in range(args.repeats)
+                )
+            ratio = f"{e2e / sb3:6.2f}" if e2e and sb3 else f"{'-':>6}"
+            e2e_txt = f"{e2e:>19.1f}" if e2e else f"{'-':>19}"
             print(
-                f"{batch:>6} {precision:>9} {compile_mode:>15} {ups:>10.1f} {flops:>10.2f} "
+                f"{batch:>6} {precision:>10} {compile_mode:>15} {ups:>10.1f} {flops:>10.2f} "
                 f"{ups * flops:>8.0f} {100 * ups * flops / peak:>6.0f}% {gather:>7} "
-                f"{e2e:>19.1f} {sb3_txt} {ratio}"
+                f"{e2e_txt} {sb3_txt} {ratio}"
             )
     print()
     print(f"networks: actor and twin critics {args.layers}x{args.hidden} ({args.style})")

@@ -39,12 +39,12 @@ SIMBA_EXPANSION = 4
 class _WeightCopy(NamedTuple):
     source: torch.Tensor  # the weight it was made from (held, so its address is not reused)
     version: int  # the source's version counter when it was made
-    copy: torch.Tensor
+    copy: torch.Tensor  # the cast, with its graph when the source requires grad
 
 
-#: The low-precision weight copies of the innermost active :func:`weight_copies` region,
-#: keyed by the source's storage address, shape and strides (None: no region).
-_COPIES: contextvars.ContextVar[dict[tuple, _WeightCopy] | None] = contextvars.ContextVar(
+#: The low-precision weight copies of the active :func:`weight_copies` region, by the
+#: source's storage address (None: no region).
+_COPIES: contextvars.ContextVar[dict[int, _WeightCopy] | None] = contextvars.ContextVar(
     "legion_weight_copies", default=None
 )
 
@@ -52,7 +52,7 @@ _COPIES: contextvars.ContextVar[dict[tuple, _WeightCopy] | None] = contextvars.C
 @contextlib.contextmanager
 def weight_copies(enabled: bool = True) -> Iterator[None]:
     """A region in which every :class:`EnsembleLinear` under autocast casts each weight once
-    and reuses that copy for every later use of the same weight, or of a detached alias of it
+    and reuses that cast for every later use of the same weight, or of a detached alias of it
     (the critics' frozen pass in SAC's actor loss): one cast per weight per update, where
     autocast's own cache covers only the parameters themselves. The copies are dropped when
     the outermost region ends; nested regions share them."""
@@ -64,53 +64,33 @@ def weight_copies(enabled: bool = True) -> Iterator[None]:
         _COPIES.reset(token)
 
 
-def _weight_copy(w: torch.Tensor, dtype: torch.dtype) -> torch.Tensor | None:
-    """``w`` in ``dtype`` from the active region's copies, made on first use (None: outside a
-    region, or a tensor of a functorch transform or already in ``dtype``: the plain path)."""
+def _weight_copy(w: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """``w`` in ``dtype``: the active region's cast of it (or of the parameter it is a detached
+    alias of), made on first use; differentiable where ``w`` requires grad, exactly as
+    autocast's own cast, which is what runs outside a region."""
     copies = _COPIES.get()
     if copies is None or w.dtype == dtype or torch._C._functorch.is_functorch_wrapped_tensor(w):
-        return None
-    key = (w.data_ptr(), w.shape, w.stride(), w.dtype)
+        return w
+    key = w.data_ptr()
     c = copies.get(key)
-    if c is not None and c.version == w._version:
-        return c.copy
-    with torch.no_grad():
-        copy = w.detach().to(dtype)
+    if (
+        c is not None
+        and c.version == w._version
+        and c.source.shape == w.shape
+        and c.source.stride() == w.stride()
+        and (c.copy.requires_grad or not w.requires_grad)
+    ):
+        return c.copy if w.requires_grad else c.copy.detach()
+    copy = w.to(dtype)
     copies[key] = _WeightCopy(w, w._version, copy)
     return copy
-
-
-class _AffineWithCopy(torch.autograd.Function):
-    """``baddbmm(bias, x, weight)`` computed with low-precision copies of weight and bias; the
-    gradients are the ones autocast's cast-then-``baddbmm`` gives, in the same order of
-    operations (input and bias cast to the copy's dtype; gradients cast back to each input's)."""
-
-    @staticmethod
-    def forward(ctx, x, weight, bias, weight_lp, bias_lp):  # noqa: ANN001, ANN205
-        xl = x.to(weight_lp.dtype)
-        ctx.save_for_backward(xl, weight_lp)
-        ctx.dtypes = (x.dtype, weight.dtype, bias.dtype)
-        return torch.baddbmm(bias_lp, xl, weight_lp)
-
-    @staticmethod
-    def backward(ctx, grad):  # noqa: ANN001, ANN205
-        x, weight = ctx.saved_tensors
-        x_dtype, w_dtype, b_dtype = ctx.dtypes
-        gx = gw = gb = None
-        if ctx.needs_input_grad[0]:
-            gx = grad.bmm(weight.transpose(1, 2)).to(x_dtype)
-        if ctx.needs_input_grad[1]:
-            gw = x.transpose(1, 2).bmm(grad).to(w_dtype)
-        if ctx.needs_input_grad[2]:
-            gb = grad.sum(1, keepdim=True).to(b_dtype)
-        return gx, gw, gb, None, None
 
 
 class EnsembleLinear(nn.Module):
     """``E`` independent affine maps: ``x (E, B, in) -> (E, B, out)``.
 
-    Under autocast inside a :func:`weight_copies` region it multiplies with the region's copy
-    of its weight in the autocast dtype (the same numbers as autocast's cast, made once).
+    Under autocast inside a :func:`weight_copies` region it multiplies with the region's cast
+    of its weight (the same numbers as autocast's own cast, made once per region).
     """
 
     def __init__(self, ensemble: int, in_dim: int, out_dim: int) -> None:
@@ -127,12 +107,10 @@ class EnsembleLinear(nn.Module):
         self.bias.uniform_(-bound, bound)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        w = self.weight
         if not torch.compiler.is_compiling() and torch.is_autocast_enabled(x.device.type):
-            dtype = torch.get_autocast_dtype(x.device.type)
-            w, b = _weight_copy(self.weight, dtype), _weight_copy(self.bias, dtype)
-            if w is not None and b is not None:
-                return _AffineWithCopy.apply(x, self.weight, self.bias, w, b)
-        return torch.baddbmm(self.bias, x, self.weight)
+            w = _weight_copy(w, torch.get_autocast_dtype(x.device.type))
+        return torch.baddbmm(self.bias, x, w)
 
 
 class EnsembleLayerNorm(nn.Module):
