@@ -154,12 +154,13 @@ def test_bf16_weight_copies_cast_each_weight_once_per_update():
         torch.manual_seed(0)
         sac = SAC(12, 4, 0, 2, SACConfig(hidden=32, bf16=True, bf16_weight_copies=copies))
         sac.update(batch())
-        with _CountCasts(shapes(sac.critic)) as count:
+        with _CountCasts(shapes(sac.critic)) as critic, _CountCasts(shapes(sac.actor)) as actor:
             sac.losses(batch())  # the forward passes of one update
-        counts[copies] = count.n
+        counts[copies] = critic.n, actor.n
     layers = len(shapes(sac.critic))
-    # online critics once (copies) or twice (the frozen pass in the actor loss), targets once
-    assert counts == {True: 2 * layers, False: 3 * layers}
+    # online critics once (copies) or twice (the frozen pass in the actor loss), targets once;
+    # the actor once either way (π(s′) without gradients, then π(s) with them)
+    assert counts == {True: (2 * layers, layers), False: (3 * layers, layers)}
 
 
 def test_a_weight_copy_is_made_again_after_the_weight_changes():

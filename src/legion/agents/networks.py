@@ -80,10 +80,11 @@ def _weight_copy(w: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
         and c.source.stride() == w.stride()
         and (c.copy.requires_grad or not w.requires_grad)
     ):
-        return c.copy if w.requires_grad else c.copy.detach()
-    copy = w.to(dtype)
+        return c.copy if w.requires_grad and torch.is_grad_enabled() else c.copy.detach()
+    with torch.enable_grad():  # kept with its graph for a later pass with gradients
+        copy = w.to(dtype)
     copies[key] = _WeightCopy(w, w._version, copy)
-    return copy
+    return copy if torch.is_grad_enabled() else copy.detach()
 
 
 class EnsembleLinear(nn.Module):
