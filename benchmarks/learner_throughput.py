@@ -222,20 +222,21 @@ def main() -> None:
             bf16_weight_copies=precision == "bf16",
             compile=compile_mode,
         )
-    # the peaks before and after, the configurations in turn in every round: a drift of the
-    # machine's speed during the run shows in every configuration alike
-    peaks = [(gemm_peak(torch.float32, dev), gemm_peak(torch.bfloat16, dev))]
+    # every round measures the GEMM peaks and then each configuration in turn, and each number
+    # is the median over rounds: a drift of the machine's speed reaches all of them alike
+    peaks: dict[torch.dtype, list[float]] = {torch.float32: [], torch.bfloat16: []}
     rounds: dict[tuple, list[float]] = {key: [] for key in configs}
     for _ in range(args.repeats):
+        for dtype, values in peaks.items():
+            values.append(gemm_peak(dtype, dev))
         for key, cfg in configs.items():
             rounds[key].append(updates_per_s(cfg, args.seconds, dev))
-    peaks.append((gemm_peak(torch.float32, dev), gemm_peak(torch.bfloat16, dev)))
-    p32, p16 = (max(p[i] for p in peaks) for i in (0, 1))
+    p32, p16 = (statistics.median(peaks[d]) for d in (torch.float32, torch.bfloat16))
     where = torch.cuda.get_device_name() if dev.startswith("cuda") else f"threads {threads}"
+    span = {d: f"{min(v):.0f}-{max(v):.0f}" for d, v in peaks.items()}
     print(
-        f"{where}; measured GEMM peak (the higher of before and after): fp32 {p32:.0f} "
-        f"GFLOP/s ({peaks[0][0]:.0f} / {peaks[1][0]:.0f}), bf16 {p16:.0f} GFLOP/s "
-        f"({peaks[0][1]:.0f} / {peaks[1][1]:.0f})"
+        f"{where}; measured GEMM peak (median of {args.repeats} rounds): fp32 {p32:.0f} GFLOP/s "
+        f"(rounds {span[torch.float32]}), bf16 {p16:.0f} GFLOP/s (rounds {span[torch.bfloat16]})"
     )
     print()
     head = (
