@@ -63,9 +63,9 @@ def test_trained_agents_are_measured_once_and_their_tables_rebuild_the_same(tmp_
     results = tmp_path / "sweep" / "results"
     results.mkdir()
     index = []
-    for (name, run), agent in zip(trials, ["legion", "finetune"]):
+    for (name, run), variant in zip(trials, ["legion+clone", "finetune"]):  # the recipe's axis
         shutil.copyfile(run / "summary.json", results / f"{name}.json")
-        settings = {"agent": agent, "stream": COFFEE, "seed": "0"}
+        settings = {"variant": variant, "stream": COFFEE, "seed": "0"}
         index.append({"trial": name, "settings": settings, "summary": f"{name}.json"})
     (results / "index.json").write_text(json.dumps({"trials": index}))
     written = measure_trials(trials, results, log=lambda _: None)
@@ -89,5 +89,7 @@ def test_trained_agents_are_measured_once_and_their_tables_rebuild_the_same(tmp_
     text = Path(a["markdown"]).read_text()
     assert "Long-horizon commands with the trained agents" in text
     assert "scripted experts (upper bound)" in text and "coffee/coffee-pull" in text
+    assert "| make the coffee | given | legion+clone | 1 |" in text  # by the variant's name
     rows = json.loads(Path(a["headline"]).read_text())["rows"]
-    assert rows[0]["experiment"] == "long-horizon" and "make the coffee" in rows[0]["quantity"]
+    assert rows[0]["experiment"] == "long-horizon"
+    assert rows[0]["quantity"] == "legion+clone 'make the coffee' (given order)"

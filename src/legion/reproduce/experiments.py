@@ -628,6 +628,11 @@ def variant_of(e: Entry) -> str:
     return e.settings.get("variant", "full")
 
 
+def method_of(e: Entry) -> str:
+    """The trial's variant where its sweep has a ``variants`` axis, else its agent."""
+    return e.settings.get("variant") or e.agent
+
+
 def _ablation_tables(entries: list[Entry]) -> list[Table]:
     groups = by(entries, variant_of)
     out = [
@@ -843,7 +848,7 @@ def _long_horizon_tables(entries: list[Entry]) -> list[Table]:
     rows, per_step = [], []
     for command, es in _commands(entries).items():
         order = es[0].extras["compose"]["order"]
-        for agent, group in by(es, lambda e: e.agent).items():
+        for agent, group in by(es, method_of).items():
             data = [e.extras["compose"] for e in group]
             rows.append(
                 [
@@ -869,7 +874,7 @@ def _long_horizon_tables(entries: list[Entry]) -> list[Table]:
                     f"{fresh_rate(expert['steps']):.2f}",
                 ]
             )
-        agents = by(es, lambda e: e.agent)
+        agents = by(es, method_of)
         for i, step in enumerate(es[0].extras["compose"]["steps"]):
             cells = [command, step["task"]]
             for group in agents.values():
@@ -889,7 +894,7 @@ def _long_horizon_tables(entries: list[Entry]) -> list[Table]:
     )
     header = ["command", "order", "agent", "seeds", "whole command", "subtasks", "not yet done"]
     out = [Table("Long-horizon commands with the trained agents", header, rows, note)]
-    agents = list(by([e for es in _commands(entries).values() for e in es], lambda e: e.agent))
+    agents = list(by([e for es in _commands(entries).values() for e in es], method_of))
     step_note = "Success per subtask, leaving out those already done at their first step."
     out.append(
         Table(
@@ -905,19 +910,20 @@ def _long_horizon_tables(entries: list[Entry]) -> list[Table]:
 def _long_horizon_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
     rows = []
     for command, es in _commands(entries).items():
-        legion = [e for e in es if e.agent == "legion"]
-        if not legion:
-            continue
-        est = ci([e.extras["compose"]["command_success_rate"] for e in legion])
-        rows.append(
-            HeadlineRow(
-                "long-horizon",
-                f"LEGION {command!r} ({legion[0].extras['compose']['order']} order)",
-                "shown on a robot (videos); no rate",
-                fmt_ci(est),
-                "not comparable (the paper gives demonstrations, not a success rate)",
+        for method, legion in by(es, method_of).items():
+            if not method.startswith("legion"):
+                continue
+            est = ci([e.extras["compose"]["command_success_rate"] for e in legion])
+            name = "LEGION" if method == "legion" else method
+            rows.append(
+                HeadlineRow(
+                    "long-horizon",
+                    f"{name} {command!r} ({legion[0].extras['compose']['order']} order)",
+                    "shown on a robot (videos); no rate",
+                    fmt_ci(est),
+                    "not comparable (the paper gives demonstrations, not a success rate)",
+                )
             )
-        )
     return rows
 
 
@@ -937,6 +943,12 @@ PAPER_COMMON = ["tensorboard=false"]
 #: (tests/test_diagnostics.py) and ``remedies`` can take its references from ``main``.
 OBSERVE = ["diagnostics=true", "legion.probe_every_task=true"]
 LIFELONG = ["finetune", "perfect-memory", "packnet", "ewc", "l2", "agem", "legion"]
+#: The long-horizon recipe's methods: LEGION's best variant on the cpu stream (the remedies
+#: recipe: behaviour cloning of earlier tasks, by knowledge component) and fine-tuning.
+LONG_HORIZON_METHODS = {
+    "legion+clone": ["agent=legion", "legion.clone_weight=1.0"],
+    "finetune": ["agent=finetune"],
+}
 #: The long-horizon recipe's streams: the subtasks of each scene's command.
 SCENE_STREAMS = {
     "table": ",".join(TABLE_STREAM),
@@ -1181,11 +1193,8 @@ EXPERIMENTS: dict[str, Experiment] = {
             {
                 "cpu": {
                     "preset": "table-stream",
-                    "grid": {
-                        "agent": ["legion", "finetune"],
-                        "stream": SCENE_STREAMS,
-                        "seed": [0, 1, 2],
-                    },
+                    "grid": {"stream": SCENE_STREAMS, "seed": [0, 1, 2]},
+                    "variants": LONG_HORIZON_METHODS,
                     "overrides": [
                         "steps_per_task=15000",
                         "layout_mode=random",
@@ -1195,20 +1204,20 @@ EXPERIMENTS: dict[str, Experiment] = {
                 },
                 "paper": {
                     "preset": "paper",
-                    "grid": {
-                        "agent": ["legion", "finetune"],
-                        "stream": SCENE_STREAMS,
-                        "seed": [0, 1, 2, 3, 4],
-                    },
+                    "grid": {"stream": SCENE_STREAMS, "seed": [0, 1, 2, 3, 4]},
+                    "variants": LONG_HORIZON_METHODS,
                     "overrides": PAPER_COMMON,
                 },
             },
             _long_horizon_tables,
             _long_horizon_headline,
             notes=[
+                "LEGION runs as its best variant on the cpu stream (legion+clone: the remedies "
+                "recipe's behaviour cloning of earlier tasks, by knowledge component), beside "
+                "fine-tuning.",
                 "After training, every agent runs its scene's command ten times "
                 "(legion.reproduce.commands: 'clean the table' in random orders, 'make the "
-                "coffee' in its strict order, z recalled from the knowledge space)."
+                "coffee' in its strict order, z recalled from the knowledge space).",
             ],
             after="compose",
             claim="demonstrated on a robot, no rate",
