@@ -183,3 +183,33 @@ def test_registered_ids_make_the_same_environment(mode):
             np.testing.assert_array_equal(a, b)
             assert ra == rb
     assert gymnasium.make("legion.tasks:legion/window-close").unwrapped.task == "window-close"
+
+
+def test_a_run_is_dirty_only_when_the_code_it_executes_differs_from_its_commit(tmp_path):
+    from legion.train.provenance import git_state
+
+    def git(*args):
+        subprocess.run(["git", "-C", str(tmp_path), *args], check=True, capture_output=True)
+
+    (tmp_path / "src" / "legion").mkdir(parents=True)
+    (tmp_path / "src" / "legion" / "a.py").write_text("x = 1\n")
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "docs" / "results.md").write_text("results\n")
+    git("init", "-q")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "x")
+
+    def dirty():
+        git_state.cache_clear()
+        return git_state(tmp_path)["dirty"]
+
+    (tmp_path / "docs" / "results.md").write_text("a report written by a sweep\n")
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "new.json").write_text("{}")
+    assert dirty() is False  # reports and results are not code
+    (tmp_path / "src" / "legion" / "b.py").write_text("y = 2\n")
+    assert dirty() is True  # a new source file is
+    (tmp_path / "src" / "legion" / "b.py").unlink()
+    (tmp_path / "src" / "legion" / "a.py").write_text("x = 2\n")
+    assert dirty() is True
+    git_state.cache_clear()

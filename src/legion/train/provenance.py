@@ -17,12 +17,18 @@ import subprocess
 from pathlib import Path
 from typing import Any
 
+#: What a run executes, relative to the checkout: a change elsewhere (docs, results) leaves
+#: a run's ``dirty`` false.
+CODE_PATHS = ("src", "pyproject.toml")
+
 
 @functools.cache
-def git_state() -> dict[str, Any]:
-    """The project's git commit and whether the checkout had uncommitted changes to tracked
-    files (``{"commit": None, "dirty": None}`` outside a git checkout, e.g. a wheel)."""
-    root = Path(__file__).resolve().parents[3]
+def git_state(root: Path | None = None) -> dict[str, Any]:
+    """The project's git commit and whether the code a run executes differs from it: changes
+    to tracked files or new files under :data:`CODE_PATHS` (a report written into the
+    checkout does not count; ``{"commit": None, "dirty": None}`` outside a git checkout,
+    e.g. a wheel). ``root``: the checkout (default: this package's)."""
+    root = Path(__file__).resolve().parents[3] if root is None else root
     try:
 
         def git(*args: str) -> str:
@@ -38,7 +44,7 @@ def git_state() -> dict[str, Any]:
         if not (root / "src" / "legion").is_dir():
             raise FileNotFoundError(root)
         commit = git("rev-parse", "HEAD")
-        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+        dirty = bool(git("status", "--porcelain", "--", *CODE_PATHS))
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "dirty": None}
     return {"commit": commit, "dirty": dirty}
