@@ -107,10 +107,10 @@ class SACConfig:
     bf16: bool = False
     """Run forward and backward passes under bfloat16 autocast (AVX512-BF16/AMX CPUs, GPUs)."""
     bf16_weight_copies: bool = True
-    """With ``bf16``: each linear layer keeps a bfloat16 copy of its weight, made again only
-    when the weight changes, once per optimiser step (``networks.weight_copies``); False:
-    autocast casts at every use its cache misses (each update: the critics' frozen pass in
-    the actor loss). The same numbers either way; eager only (compiled graphs fuse casts)."""
+    """With ``bf16``: each linear layer casts its weight once per update (SAC's autocast
+    region, ``networks.weight_copies``) and every pass reuses that cast, the critics' frozen
+    pass in the actor loss included; False: autocast's own cache, which misses that pass.
+    The same numbers either way; eager only (compiled graphs fuse casts)."""
     normalize_obs: bool = True
     """Map observation positions from the robot's workspace onto [-1, 1] (a fixed map)."""
     running_obs_norm: bool = False
