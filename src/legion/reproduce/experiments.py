@@ -945,10 +945,7 @@ OBSERVE = ["diagnostics=true", "legion.probe_every_task=true"]
 LIFELONG = ["finetune", "perfect-memory", "packnet", "ewc", "l2", "agem", "legion"]
 #: The long-horizon recipe's methods: LEGION's best variant on the cpu stream (the remedies
 #: recipe: behaviour cloning of earlier tasks, by knowledge component) and fine-tuning.
-LONG_HORIZON_METHODS = {
-    "legion+clone": ["agent=legion", "legion.clone_weight=1.0"],
-    "finetune": ["agent=finetune"],
-}
+LONG_HORIZON_METHODS = {k: REMEDIES[k] for k in ("legion+clone", "finetune")}
 #: The long-horizon recipe's streams: the subtasks of each scene's command.
 SCENE_STREAMS = {
     "table": ",".join(TABLE_STREAM),
