@@ -6,7 +6,8 @@ Prints, for the given network sizes and batch sizes, in one run on one machine:
 * updates/s of LEGION's SAC update, fp32 and bf16 autocast, its FLOPs and the fraction of the
   measured peak it reaches (``bf16``: with the weight copies made once per update,
   ``sac.bf16_weight_copies``; ``bf16-casts``: with autocast's own casts only);
-* end-to-end env steps/s of the lifelong training loop at one update per env step;
+* end-to-end env steps/s of the lifelong training loop at one update per env step, and the
+  share of the loop's time spent outside the update (acting, environment, replay, bookkeeping);
 * the same loop in Stable-Baselines3 (``pip install stable-baselines3==2.9.2``; skipped with a
   note when it is not installed) with the same network sizes and batch size;
 * with ``--compiles default reduce-overhead``, the same for the update through
@@ -26,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import platform
 import statistics
 import sys
 import tempfile
@@ -93,7 +93,13 @@ def updates_per_s(cfg: SACConfig, seconds: float, device: str = "cpu") -> float:
 
 def legion_env_steps_per_s(
     cfg: SACConfig, steps: int, device: str = "cpu", extra: tuple[str, ...] = ()
-) -> float:
+) -> tuple[float, float | None]:
+    """The loop's env steps per second, and the share of its time spent outside the update.
+
+    The share is ``1 - (time inside the updates) / (wall time)`` over the same timed steps:
+    acting, the environment, replay writes and the loop's bookkeeping. On a GPU the update
+    returns before its kernels finish, so the share is reported only on the CPU.
+    """
     from legion.train.config import resolve_config
     from legion.train.lifelong import Learner
 
@@ -122,7 +128,7 @@ def legion_env_steps_per_s(
     with tempfile.TemporaryDirectory() as d:
         learner = Learner(resolve_config("smoke", over), f"{d}/run")
         learner.run.log = lambda message: None  # quiet
-        t = {"updates": 0}
+        t = {"updates": 0, "inside": 0.0}
         orig = learner._update
 
         def timed_update():
@@ -130,13 +136,18 @@ def legion_env_steps_per_s(
             if t["updates"] == WARM_UPDATES + 1:
                 t["start"] = time.perf_counter()
                 t["step0"] = learner.pos.global_step
+            t0 = time.perf_counter()
             orig()
             t["end"] = time.perf_counter()
+            if t["updates"] > WARM_UPDATES:
+                t["inside"] += t["end"] - t0
             t["step1"] = learner.pos.global_step
 
         learner._update = timed_update
         learner.train()
-    return (t["step1"] - t["step0"]) / (t["end"] - t["start"])
+    wall = t["end"] - t["start"]
+    outside = 1 - t["inside"] / wall if device == "cpu" else None
+    return (t["step1"] - t["step0"]) / wall, outside
 
 
 def sb3_env_steps_per_s(cfg: SACConfig, steps: int) -> float | None:
@@ -242,7 +253,7 @@ def main() -> None:
     head = (
         f"{'batch':>6} {'precision':>10} {'compile':>15} {'updates/s':>10} {'GFLOP/upd':>10} "
         f"{'GFLOP/s':>8} {'% peak':>7} {'gather':>7} {'LEGION env-steps/s':>19} "
-        f"{'SB3 env-steps/s':>16} {'ratio':>6}"
+        f"{'outside update':>15} {'SB3 env-steps/s':>16} {'ratio':>6}"
     )
     print(head)
     for (batch, precision, compile_mode), cfg in configs.items():
@@ -255,22 +266,28 @@ def main() -> None:
         sb3 = sb3_env_steps_per_s(cfg, args.steps) if with_sb3 else None
         sb3_txt = f"{sb3:16.1f}" if sb3 else f"{'-':>16}"
         for gather in ["-"] if args.updates_only else args.gathers:
-            e2e = None
+            e2e, outside = None, None
             if not args.updates_only:
-                e2e = statistics.median(
+                runs = [
                     legion_env_steps_per_s(cfg, args.steps, dev, (f"replay.gather={gather}",))
                     for _ in range(args.repeats)
-                )
+                ]
+                e2e = statistics.median(rate for rate, _ in runs)
+                if runs[0][1] is not None:
+                    outside = statistics.median(share for _, share in runs)
             ratio = f"{e2e / sb3:6.2f}" if e2e and sb3 else f"{'-':>6}"
             e2e_txt = f"{e2e:>19.1f}" if e2e else f"{'-':>19}"
+            out_txt = f"{100 * outside:>14.1f}%" if outside is not None else f"{'-':>15}"
             print(
                 f"{batch:>6} {precision:>10} {compile_mode:>15} {ups:>10.1f} {flops:>10.2f} "
                 f"{ups * flops:>8.0f} {100 * ups * flops / peak:>6.0f}% {gather:>7} "
-                f"{e2e_txt} {sb3_txt} {ratio}"
+                f"{e2e_txt} {out_txt} {sb3_txt} {ratio}"
             )
     print()
     print(f"networks: actor and twin critics {args.layers}x{args.hidden} ({args.style})")
-    print(f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}")
+    from legion.train.provenance import cpu_model
+
+    print(f"machine: {cpu_model()}, torch {torch.__version__}")
     print("reproduce: python " + " ".join(sys.argv))
 
 
@@ -291,7 +308,7 @@ def recipe_table(args: argparse.Namespace) -> None:
             )
             extra = (f"recipe={recipe}", f"updates_per_step={cfg.updates_per_step}")
             e2e = statistics.median(
-                legion_env_steps_per_s(cfg.sac, args.steps, args.device, extra)
+                legion_env_steps_per_s(cfg.sac, args.steps, args.device, extra)[0]
                 for _ in range(args.repeats)
             )
             base = base or e2e
