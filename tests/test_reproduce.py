@@ -438,13 +438,44 @@ def test_the_overview_lists_every_experiment_and_the_built_headlines(tmp_path):
     assert "| `main` (cpu) | LEGION P(T) | 0.84 |" in text
 
 
+def test_a_section_block_of_an_experiments_tables_is_filled_from_its_build(tmp_path):
+    from legion.reproduce.overview import tables_end, tables_start, update_page
+
+    docs = tmp_path / "docs" / "results"
+    page = tmp_path / "results.md"
+    start, end = tables_start("main", "cpu"), tables_end("main", "cpu")
+    page.write_text(f"# Results\n\n## main\n\nBefore.\n\n{start}\nold\n{end}\n\nAfter.\n")
+    with pytest.raises(LegionError, match="legion reproduce main --scale cpu --build-only"):
+        update_page(page, docs)  # not built yet: the command that builds it, nothing written
+    assert "old" in page.read_text()
+    written = build(
+        get_experiment("main"),
+        "cpu",
+        gathered(tmp_path, heldout_entries()),
+        docs / "main",
+        "legion reproduce main --build-only",
+    )
+    tables = Path(written["tables"]).read_text()
+    assert "**Every method on the stream**" in tables and "**Against the paper**" not in tables
+    assert update_page(page, docs) and not update_page(page, docs)  # idempotent
+    text = page.read_text()
+    assert f"{start}\n\n{tables}\n{end}\n\nAfter.\n" in text and "old" not in text
+    assert "## main\n\nBefore.\n\n" + start in text
+    page.write_text(text.replace(end, ""))
+    with pytest.raises(LegionError, match="no end marker"):
+        update_page(page, docs)
+
+
 def test_the_committed_results_page_opens_with_the_overview_of_the_committed_headlines():
-    from legion.reproduce.overview import END, START, overview_table
+    from legion.reproduce.overview import END, START, overview_table, refresh_tables
 
     root = Path(__file__).resolve().parents[1]
-    text = (root / "docs" / "results.md").read_text()
+    page = root / "docs" / "results.md"
+    text = page.read_text()
     block = text.split(START, 1)[1].split(END, 1)[0]
     assert block == "\n\n" + overview_table(root / "docs" / "results") + "\n"
+    # and every section's block of tables is the committed build's
+    assert refresh_tables(page, text, root / "docs" / "results") == text
 
 
 REPO = Path(__file__).resolve().parents[1]
@@ -467,6 +498,7 @@ def test_each_committed_report_is_rebuilt_byte_for_byte_from_the_committed_summa
     written = build(exp, scale, Path("results/reproduce") / folder, tmp_path / "out", command)
     assert Path(written["markdown"]).read_bytes() == (docs / "report.md").read_bytes()
     assert Path(written["headline"]).read_bytes() == (docs / "headline.json").read_bytes()
+    assert Path(written["tables"]).read_bytes() == (docs / "tables.md").read_bytes()
 
 
 def test_gather_builds_from_a_sweep_in_progress_and_runs_nothing(tmp_path):

@@ -10,7 +10,15 @@ from pathlib import Path
 
 from legion.report.tables import Table
 
-__all__ = ["FigureItem", "Report", "Section", "render_html", "render_markdown", "write_report"]
+__all__ = [
+    "FigureItem",
+    "Report",
+    "Section",
+    "render_html",
+    "render_markdown",
+    "render_tables_markdown",
+    "write_report",
+]
 
 
 @dataclass(frozen=True)
@@ -149,6 +157,11 @@ def _md_table(table: Table) -> list[str]:
     if table.note:
         lines += ["", f"*{table.note}*"]
     return lines + [""]
+
+
+def render_tables_markdown(tables: list[Table]) -> str:
+    """Tables alone as Markdown, each with its bold title and its note."""
+    return "\n".join(line for t in tables for line in _md_table(t)).rstrip() + "\n"
 
 
 def _md_section(section: Section, level: int, figure_dir: str) -> list[str]:

@@ -164,7 +164,7 @@ def build(
 ) -> dict[str, Path]:
     """Write the experiment's report from the summaries in ``results`` into ``out``."""
     from legion.report.build import ReportOptions, make_report
-    from legion.report.render import Section, write_report
+    from legion.report.render import Section, render_tables_markdown, write_report
     from legion.report.runs import load_runs
 
     entries = collect(experiment, scale, results)
@@ -214,7 +214,14 @@ def build(
     atomic_write_json(
         head, {"experiment": experiment.name, "scale": scale, "rows": [asdict(r) for r in rows]}
     )
-    return {**written, "headline": head}
+    # the experiment's own tables alone, for its section of docs/results.md (overview.py)
+    own = Path(out) / "tables.md"
+    own.write_text(
+        f"*Built by `{command}` from `{results}` ({len(entries)} trials).*\n\n"
+        + render_tables_markdown(tables[1:]),
+        encoding="utf-8",
+    )
+    return {**written, "headline": head, "tables": own}
 
 
 def copy_results(sweep_results: Path, results: Path) -> None:

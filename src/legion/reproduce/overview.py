@@ -4,13 +4,17 @@ Each recipe's build writes ``docs/results/NAME[-paper]/headline.json``
 (:func:`legion.reproduce.build.build`); :func:`overview_table` gathers them in the registry's
 order, one line per measured quantity and a "not run yet" line for an experiment with no
 headline at either scale, and :func:`update_page` writes that table between two marker
-comments of the page, leaving the rest of the page as it is. It reads only committed files,
-so the same headlines give the same page, byte for byte.
+comments of the page, leaving the rest of the page as it is. The same function refreshes
+every block of an experiment's own tables that a section of the page holds
+(:func:`tables_start` … :func:`tables_end`, filled from ``docs/results/NAME/tables.md``), so
+the tables a section discusses are always the committed report's. It reads only committed
+files, so the same headlines and tables give the same page, byte for byte.
 """
 
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 from legion.errors import LegionError
@@ -18,6 +22,17 @@ from legion.reproduce.experiments import EXPERIMENTS, HEADLINE_HEADER, SCALES
 
 START = "<!-- legion reproduce: overview (rebuilt by `legion reproduce --overview`) -->"
 END = "<!-- /legion reproduce: overview -->"
+_TABLES = re.compile(r"<!-- legion reproduce: tables of ([\w-]+) \((\w+)\) -->")
+
+
+def tables_start(name: str, scale: str) -> str:
+    """The marker that opens a block of ``name``'s tables at ``scale`` in a page."""
+    return f"<!-- legion reproduce: tables of {name} ({scale}) -->"
+
+
+def tables_end(name: str, scale: str) -> str:
+    """The marker that closes it."""
+    return f"<!-- /legion reproduce: tables of {name} ({scale}) -->"
 
 
 def headline_file(docs_results: Path, name: str, scale: str) -> Path:
@@ -64,21 +79,45 @@ def overview_table(docs_results: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _replace_block(page: Path, text: str, start: str, end: str, content: str) -> str:
+    head, rest = text.split(start, 1)
+    if end not in rest:
+        raise LegionError(f"{page}: the marker {start!r} has no end marker {end!r}")
+    _, tail = rest.split(end, 1)
+    return f"{head}{start}\n\n{content}\n{end}{tail}"
+
+
+def refresh_tables(page: Path, text: str, docs_results: Path) -> str:
+    """``text`` with every block of an experiment's tables filled from its built
+    ``tables.md``; a block whose experiment has not been built is an error naming the
+    command that builds it."""
+    for name, scale in dict.fromkeys(_TABLES.findall(text)):
+        source = headline_file(docs_results, name, scale).with_name("tables.md")
+        if not source.is_file():
+            raise LegionError(
+                f"{page} shows the tables of {name} ({scale}), but {source} does not exist: "
+                f"run `legion reproduce {name} --scale {scale} --build-only`"
+            )
+        content = source.read_text(encoding="utf-8")
+        text = _replace_block(
+            page, text, tables_start(name, scale), tables_end(name, scale), content
+        )
+    return text
+
+
 def update_page(page: Path, docs_results: Path) -> bool:
     """Write the overview between :data:`START` and :data:`END` of ``page`` (after its first
-    heading if the markers are not there yet); True if the page changed."""
+    heading if the markers are not there yet) and refresh its blocks of experiments' tables
+    (:func:`refresh_tables`); True if the page changed."""
     page = Path(page)
     text = page.read_text() if page.is_file() else "# Results\n"
-    block = f"{START}\n\n{overview_table(docs_results)}\n{END}"
     if START in text:
-        if END not in text:
-            raise LegionError(f"{page}: the overview's start marker has no end marker {END!r}")
-        head, rest = text.split(START, 1)
-        _, tail = rest.split(END, 1)
-        new = head + block + tail
+        new = _replace_block(page, text, START, END, overview_table(docs_results))
     else:
+        block = f"{START}\n\n{overview_table(docs_results)}\n{END}"
         first, _, rest = text.partition("\n")
         new = f"{first}\n\n{block}\n{rest}" if first.startswith("#") else f"{block}\n\n{text}"
+    new = refresh_tables(page, new, docs_results)
     if new == text:
         return False
     page.write_text(new)
