@@ -2,7 +2,9 @@
 instance, retries that resume a crashed trial) and submitit (its local executor; the
 preemption path that checkpoints a trial and requeues it)."""
 
+import contextlib
 import json
+import signal
 import threading
 import time
 
@@ -210,13 +212,32 @@ def slurm_missing() -> str | None:
     return None
 
 
-@pytest.mark.slow  # about a minute: four Slurm jobs of a smoke sweep
+@contextlib.contextmanager
+def deadline(seconds: int, what: str):
+    """Fail (instead of waiting forever) when the block takes longer than ``seconds``: a job
+    a broken cluster leaves pending would otherwise hold the suite until CI's own limit."""
+
+    def expire(signum, frame):
+        raise TimeoutError(f"{what} took over {seconds} s (squeue: jobs still pending?)")
+
+    previous = signal.signal(signal.SIGALRM, expire)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+# in the default suite where a cluster answers (CI's .ci/run starts one with .ci/slurm-up):
+# about 30 s for four Slurm jobs of a smoke sweep
 @pytest.mark.skipif(slurm_missing() is not None, reason=str(slurm_missing()))
 def test_a_sweep_on_a_real_slurm_cluster_runs_gathers_and_is_not_resubmitted(tmp_path):
     spec = spec_of({"agent": ["finetune", "legion"], "seed": [0, 1]})
     root = tmp_path / "slurm-sweep"
-    backend = SlurmBackend(root / "slurm", timeout_min=20, poll_s=1.0)
-    out = run_sweep(spec, root, backend, log=quiet)
+    backend = SlurmBackend(root / "slurm", timeout_min=10, poll_s=1.0)
+    with deadline(600, "the Slurm sweep"):
+        out = run_sweep(spec, root, backend, log=quiet)
     assert set(out["codes"].values()) == {0} and len(out["codes"]) == 4
     index = load_index(root)
     assert [e["state"] for e in index["trials"]] == ["done"] * 4
