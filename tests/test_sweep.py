@@ -7,6 +7,7 @@ import json
 import signal
 import threading
 import time
+from pathlib import Path
 
 import pytest
 import yaml
@@ -156,12 +157,108 @@ def test_local_sweep_skips_what_is_done_and_resumes_what_crashed(tmp_path, monke
     assert not any(" start " in line for line in again), "finished trials are skipped"
 
 
+@pytest.mark.slow  # the cluster test below runs a sweep on Ray in the default suite
 def test_a_sweep_on_a_local_ray_instance_runs_and_gathers(tmp_path):
     spec = spec_of({"seed": [0, 1]})
     out = run_sweep(spec, tmp_path / "ray", RayBackend(retries=0), log=quiet)
     assert set(out["codes"].values()) == {0}
     index = load_index(tmp_path / "ray")
     assert [e["state"] for e in index["trials"]] == ["done", "done"]
+
+
+def _pid_running(trial_out) -> int | None:
+    """The pid of the ``legion train`` process of the trial writing to ``trial_out``."""
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            argv = (proc / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"train" in argv and str(trial_out).encode() in argv:
+            return int(proc.name)
+    return None
+
+
+def _parent_of(pid: int) -> int:
+    stat = Path(f"/proc/{pid}/stat").read_text()
+    return int(stat.rsplit(")", 1)[1].split()[1])
+
+
+@pytest.fixture
+def ray_cluster():
+    """A Ray cluster started as a user starts one (``ray start --head`` on 127.0.0.1), and
+    stopped at the end; yields its address."""
+    import os
+    import shutil
+    import socket
+    import subprocess
+    import sys
+
+    ray_cli = shutil.which("ray", path=str(Path(sys.executable).parent)) or shutil.which("ray")
+    if ray_cli is None:
+        pytest.skip("no `ray` command (pip install ray)")
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    env = {**os.environ, "RAY_worker_niceness": "0"}
+    start = [ray_cli, "start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}"]
+    start += ["--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats"]
+    subprocess.run(start, env=env, check=True, capture_output=True, timeout=120)
+    try:
+        yield f"127.0.0.1:{port}"
+    finally:
+        subprocess.run([ray_cli, "stop", "--force"], capture_output=True, timeout=120)
+
+
+def test_a_ray_cluster_sweep_survives_a_killed_worker_and_is_not_rerun(tmp_path, ray_cluster):
+    """2 agents x 2 seeds on a cluster of `ray start`: the Ray worker running one trial is
+    SIGKILLed mid-run (after its first checkpoint); Ray retries the task, the trial resumes
+    from its checkpoint and ends with the curves of an uninterrupted run; a second run of the
+    finished sweep starts nothing."""
+    import os
+
+    longer = [*SMALL, "steps_per_task=600", "checkpoint_every=200", "eval_every=300"]
+    spec = parse_spec(
+        {
+            "name": "t",
+            "preset": "smoke",
+            "grid": {"agent": ["finetune", "legion"], "seed": [0, 1]},
+            "overrides": longer,
+            "resources": {"threads": 1},
+        }
+    )
+    (victim,) = [t for t in spec.trials(tmp_path / "ray") if t.name == "agent-finetune_seed-0"]
+    reference = tmp_path / "reference"
+    alone = parse_only(["agent=finetune", "seed=0"])
+    run_sweep(spec, reference, LocalBackend(jobs=1, poll_s=0.2), log=quiet, only=alone)
+    outcome, errors = {}, []
+
+    def sweep():
+        try:
+            backend = RayBackend(address=ray_cluster, retries=3)
+            outcome.update(run_sweep(spec, tmp_path / "ray", backend, log=quiet))
+        except Exception as err:  # surfaced below
+            errors.append(err)
+
+    worker = threading.Thread(target=sweep)
+    worker.start()
+    latest = victim.out / "checkpoints" / "LATEST"
+    deadline = time.monotonic() + 300
+    while not latest.is_file() and worker.is_alive() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    pid = _pid_running(victim.out)
+    assert pid is not None and not (victim.out / "summary.json").exists(), "caught mid-run"
+    os.kill(pid, signal.SIGSTOP)  # it cannot finish before its worker is killed
+    os.kill(_parent_of(pid), signal.SIGKILL)  # the Ray worker; the trial dies with it
+    worker.join(600)
+    assert not worker.is_alive() and not errors, errors
+    assert set(outcome["codes"].values()) == {0} and len(outcome["codes"]) == 4
+    assert [e["state"] for e in load_index(tmp_path / "ray")["trials"]] == ["done"] * 4
+    assert "resumed from step-" in (victim.out / "log.txt").read_text()
+    assert_same_curves(victim.out, reference / "trials" / victim.name)
+    again = run_sweep(spec, tmp_path / "ray", RayBackend(address=ray_cluster), log=quiet)
+    assert again["codes"] == {}, "a finished sweep starts nothing"
 
 
 def test_a_local_ray_instance_runs_its_trials_at_normal_priority():
