@@ -72,6 +72,25 @@ def test_bad_specs_name_the_problem(data, message):
         parse_spec({"preset": "smoke", **data}, "spec.yaml")
 
 
+def test_resources_above_the_machine_fail_before_the_folder_is_touched(tmp_path):
+    from legion.sweep.backends import machine_cores
+
+    cores = machine_cores()
+    too_many = spec_of({"seed": [0]}, resources={"threads": cores + 1})
+    for backend in (LocalBackend(), RayBackend(), SlurmBackend(tmp_path / "s", cluster="local")):
+        with pytest.raises(LegionError, match=rf"resources.threads={cores + 1}: .*\({cores}\)"):
+            run_sweep(too_many, tmp_path / "sweep", backend, log=quiet)
+    import torch
+
+    if not torch.cuda.is_available():
+        with pytest.raises(LegionError, match="resources.gpus=1: .*this machine has \\(0\\)"):
+            run_sweep(
+                spec_of({"seed": [0]}, resources={"gpus": 1}), tmp_path / "sweep", LocalBackend()
+            )
+    assert not (tmp_path / "sweep").exists()
+    LocalBackend().check(spec_of({"seed": [0]}, resources={"threads": cores}))  # fits
+
+
 def test_a_spec_file_and_its_errors(tmp_path):
     path = tmp_path / "s.yaml"
     path.write_text(yaml.safe_dump({"preset": "smoke", "grid": {"seed": [0, 1]}}))
@@ -259,6 +278,9 @@ def test_a_ray_cluster_sweep_survives_a_killed_worker_and_is_not_rerun(tmp_path,
     assert_same_curves(victim.out, reference / "trials" / victim.name)
     again = run_sweep(spec, tmp_path / "ray", RayBackend(address=ray_cluster), log=quiet)
     assert again["codes"] == {}, "a finished sweep starts nothing"
+    wide = spec_of({"seed": [0]}, resources={"threads": 3})  # the cluster's node has 2 CPUs
+    with pytest.raises(LegionError, match="any node of the Ray cluster at 127.0.0.1"):
+        RayBackend(address=ray_cluster).check(wide)
 
 
 def test_a_local_ray_instance_runs_its_trials_at_normal_priority():

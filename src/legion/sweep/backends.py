@@ -36,9 +36,47 @@ Events = Callable[[Trial | None, str, str], None]
 class Backend(Protocol):
     name: str
 
+    def check(self, spec: SweepSpec) -> None:
+        """Raise :class:`LegionError` if one trial's resources cannot be met where the trials
+        run (called before the sweep folder is touched)."""
+        ...
+
     def run(self, spec: SweepSpec, trials: list[Trial], on_event: Events) -> dict[str, int]:
         """Run every trial; returns each trial's last exit status by name."""
         ...
+
+
+def machine_cores() -> int:
+    """The cores this process may use."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return cores or 1
+
+
+def _cuda_devices() -> int:
+    """The CUDA devices this process sees (imports torch: called only when a spec asks for
+    GPUs)."""
+    import torch
+
+    return torch.cuda.device_count() if torch.cuda.is_available() else 0
+
+
+def check_fits(spec: SweepSpec, cores: int, gpus: int | None, where: str) -> None:
+    """One trial's ``resources`` against the largest place a trial can run (``gpus=None``:
+    not known there)."""
+    if spec.threads > cores:
+        raise LegionError(
+            f"resources.threads={spec.threads}: a trial needs more CPUs than {where} has "
+            f"({cores}); lower resources.threads"
+        )
+    if spec.gpus > 0 and gpus is not None and spec.gpus > gpus:
+        raise LegionError(
+            f"resources.gpus={spec.gpus:g}: a trial needs more GPUs than {where} has ({gpus}); "
+            "set resources.gpus to 0 for CPU trials"
+        )
+
+
+def check_this_machine(spec: SweepSpec) -> None:
+    check_fits(spec, machine_cores(), _cuda_devices() if spec.gpus > 0 else 0, "this machine")
 
 
 class LocalBackend:
@@ -48,6 +86,9 @@ class LocalBackend:
 
     def __init__(self, jobs: int | None = None, poll_s: float = 1.0) -> None:
         self.jobs, self.poll_s = jobs, poll_s
+
+    def check(self, spec: SweepSpec) -> None:
+        check_this_machine(spec)
 
     def run(self, spec: SweepSpec, trials: list[Trial], on_event: Events) -> dict[str, int]:
         jobs = self.jobs or max(1, (os.cpu_count() or 1) // spec.threads)
@@ -117,6 +158,25 @@ class RayBackend:
             )
         else:
             ray.init(address=self.address, log_to_driver=False)
+
+    def check(self, spec: SweepSpec) -> None:
+        """A local instance is this machine; on a cluster, a trial must fit on one node."""
+        if self.address is None:
+            check_this_machine(spec)
+            return
+        import ray
+
+        started = not ray.is_initialized()
+        if started:
+            self.connect()
+        try:
+            nodes = [n["Resources"] for n in ray.nodes() if n.get("Alive")]
+        finally:
+            if started:
+                ray.shutdown()
+        cores = int(max((n.get("CPU", 0) for n in nodes), default=0))
+        gpus = int(max((n.get("GPU", 0) for n in nodes), default=0))
+        check_fits(spec, cores, gpus, f"any node of the Ray cluster at {self.address}")
 
     def run(self, spec: SweepSpec, trials: list[Trial], on_event: Events) -> dict[str, int]:
         try:
@@ -213,6 +273,19 @@ class SlurmBackend:
         self.folder, self.cluster = Path(folder), cluster
         self.timeout_min, self.partition = timeout_min, partition
         self.parallelism, self.signal_delay_s, self.poll_s = parallelism, signal_delay_s, poll_s
+
+    def check(self, spec: SweepSpec) -> None:
+        """submitit's local executor is this machine; on Slurm, a trial must fit on one node
+        (``sinfo``'s CPUs per node; GPUs are left to Slurm's own check)."""
+        import shutil
+
+        if self.cluster == "local" or shutil.which("sbatch") is None:
+            check_this_machine(spec)
+            return
+        probe = subprocess.run(["sinfo", "-h", "-o", "%c"], capture_output=True, text=True)
+        counts = [int(c.rstrip("+")) for c in probe.stdout.split() if c.rstrip("+").isdigit()]
+        if probe.returncode == 0 and counts:
+            check_fits(spec, max(counts), None, "any node of the Slurm cluster")
 
     def run(self, spec: SweepSpec, trials: list[Trial], on_event: Events) -> dict[str, int]:
         try:

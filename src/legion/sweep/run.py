@@ -72,6 +72,7 @@ def run_sweep(
     start, every ``every_s`` seconds while trials run, and at the end; then gather every
     finished trial of the sweep, selected or not."""
     table = table or log
+    backend.check(spec)  # a trial that cannot fit fails here, before the folder is touched
     trials = prepare(spec, root, backend.name, log)
     chosen = select(trials, only or {})
     part = f" ({len(chosen)} selected by --only)" if only else ""
