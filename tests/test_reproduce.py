@@ -144,7 +144,7 @@ def test_borrowed_trials_are_read_from_the_lenders_results_as_the_borrowers_vari
         ("legion+clone", 1),
     ]
     assert [e.settings.get("from") for e in entries] == ["main"] * 6 + [None] * 2
-    method, goal, paired = exp.tables(entries)
+    method, goal, paired, *ablation = exp.tables(entries)
     assert [r[0] for r in method.rows] == ["legion", "finetune", "legion+clone"]
     assert goal.title == "The goal: LEGION's best variant"
     by_name = {r[0]: r for r in paired.rows}
@@ -224,6 +224,21 @@ def test_the_remedies_goal_table_judges_each_criterion_of_the_best_variant():
     fewer = [e for e in entries if not (e.settings["variant"] == "packnet" and e.seed == 4)]
     goal = next(t for t in get_experiment("remedies").tables(fewer) if "goal" in t.title)
     assert "as few as 4, so they are provisional" in goal.note
+    # each remedy of the best variant off in turn: here cloning alone, which leaves LEGION
+    (off,) = [t for t in get_experiment("remedies").tables(entries) if "remedies off" in t.title]
+    assert off.rows == [
+        ["legion.clone_weight=1.0", "legion", "5", "0.17 [0.16, 0.18]", "-0.08", "outside"]
+    ]
+    # a best variant of two remedies: each one off, and both (the paper's LEGION)
+    two = [
+        *(entry("legion+clone+critic", s, 0.95, 0.0) for s in seeds),
+        *(e for e in entries if e.settings["variant"] != "packnet"),
+    ]
+    (off,) = [t for t in get_experiment("remedies").tables(two) if "remedies off" in t.title]
+    assert [r[:2] for r in off.rows] == [
+        ["legion.clone_critic_weight=1.0, legion.clone_weight=1.0", "legion"],
+        ["legion.clone_critic_weight=1.0", "legion+clone"],
+    ]
 
 
 def test_orders_are_named_from_the_stream():

@@ -767,6 +767,47 @@ def _remedy_goal_table(groups: dict[str, list[Entry]]) -> Table | None:
     return Table("The goal: LEGION's best variant", header, rows, note)
 
 
+def remedy_switches(variant: str) -> set[str]:
+    """The settings by which a LEGION variant of :data:`REMEDIES` differs from the paper's
+    LEGION (its remedies)."""
+    return set(REMEDIES[variant]) - set(REMEDIES["legion"])
+
+
+def _remedy_ablation_table(groups: dict[str, list[Entry]]) -> Table | None:
+    """The best variant against each variant that has a strict subset of its remedies (the
+    paper's LEGION: all of them off), paired by seed: what each remedy contributes."""
+    best = best_variant(groups)
+    if best is None or best not in REMEDIES or not remedy_switches(best):
+        return None
+    on = remedy_switches(best)
+    rows = []
+    for name, es in groups.items():
+        if name == best or name not in REMEDIES or not name.startswith("legion"):
+            continue
+        if not remedy_switches(name) < on:
+            continue
+        d, seeds = paired(groups[best], es, lambda e: e.final)
+        if d is None:
+            continue
+        f, _ = paired(groups[best], es, forgetting)
+        inside = d.ci_low <= 0.0 <= d.ci_high
+        off = ", ".join(sorted(on - remedy_switches(name)))
+        rows.append(
+            [off, name, str(len(seeds)), fmt_ci(d), fmt_ci(f)]
+            + ["inside the noise" if inside else "outside"]
+        )
+    if not rows:
+        return None
+    note = (
+        f"Each row switches off the named settings of {best} (its remedies), which leaves the "
+        "variant named; Δ is the per-seed difference of the best variant minus that variant "
+        "on the seeds both have, with a bootstrap over the pairs; inside the noise: 0 is in "
+        "the interval."
+    )
+    header = ["off", "leaves", "pairs", f"Δ P(T), {best} − it", "Δ forgetting", "difference"]
+    return Table(f"The best variant ({best}) with its remedies off", header, rows, note)
+
+
 def _remedy_tables(entries: list[Entry]) -> list[Table]:
     groups = by(entries, variant_of)
     note = (
@@ -776,7 +817,9 @@ def _remedy_tables(entries: list[Entry]) -> list[Table]:
     out = [_method_table("LEGION's remedies and the baselines", groups, note)]
     goal = _remedy_goal_table(groups)
     p = _paired_table("Paired against the paper's LEGION", groups, "legion")
-    return out + ([goal] if goal else []) + ([p] if p else []) + _mechanism_tables(groups)
+    ablation = _remedy_ablation_table(groups)
+    out += [t for t in (goal, p, ablation) if t is not None]
+    return out + _mechanism_tables(groups)
 
 
 def _remedy_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
