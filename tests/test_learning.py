@@ -7,9 +7,9 @@ evaluated every 5,000 steps on 20 seeded random layouts, reached 0.75 (seed 0) a
 2026-12-13). On the 20 held-out layouts of ``legion.tasks.layouts`` (the protocol every run is
 now evaluated with) seed 1 scored 0.05, 0.65 and 0.70 at 5k, 10k and 15k steps (Intel Xeon
 @ 2.00GHz, one thread, 2026-12-18), and 0.05, 0.35 and 0.90 on an AMD EPYC (one thread,
-2026-12-21; ``results/learning-checks/``). A run is deterministic on a given CPU and thread count but
-not across CPU models, so the threshold leaves room: at least half of the held-out layouts
-solved within 15k steps, from a policy that solves almost none at 5k.
+2026-12-21; ``results/learning-checks/``). A run is deterministic on a given CPU and thread
+count but not across CPU models, so the threshold leaves room: at least half of the held-out
+layouts solved within 15k steps, from a policy that solves almost none at 5k.
 """
 
 import pytest
