@@ -550,3 +550,35 @@ def test_gather_builds_from_a_sweep_in_progress_and_runs_nothing(tmp_path):
     assert (results / "variant-legion-clone_seed-0.json").is_file()
     text = (tmp_path / "docs" / "report.md").read_text()
     assert "legion+clone" in text and "main's trials of the same seeds" in text
+
+
+def test_gathering_a_fresh_sweep_folder_keeps_the_finished_trials_already_gathered(tmp_path):
+    """A sweep folder started afresh (its earlier folder lost, or run for some cells only)
+    lists the trials it has not finished as pending: gathering it keeps the results
+    folder's finished entries of those trials and takes the sweep's finished ones."""
+    from legion.atomic import atomic_write_json
+    from legion.reproduce.build import copy_results
+
+    def entry(trial, state):
+        done = state == "done"
+        return {"trial": trial, "settings": {}, "state": state, "step": 9 if done else 0,
+                "summary": f"{trial}.json" if done else None}  # fmt: skip
+
+    results, sweep = tmp_path / "results", tmp_path / "sweep"
+    results.mkdir()
+    sweep.mkdir()
+    for trial in ("a", "b"):
+        (results / f"{trial}.json").write_text('{"old": 1}')
+    (sweep / "c.json").write_text('{"new": 1}')
+    old = [entry("a", "done"), entry("b", "done"), entry("c", "pending")]
+    atomic_write_json(results / "index.json", {"sweep": "s", "trials": old})
+    new = [entry("a", "pending"), entry("b", "resumable"), entry("c", "done")]
+    atomic_write_json(sweep / "index.json", {"sweep": "s", "trials": new})
+    (results / "b.json").unlink()  # an entry whose summary is gone is not kept
+
+    copy_results(sweep, results)
+    index = json.loads((results / "index.json").read_text())
+    states = [(t["trial"], t["state"]) for t in index["trials"]]
+    assert states == [("a", "done"), ("b", "resumable"), ("c", "done")]
+    assert json.loads((results / "c.json").read_text()) == {"new": 1}
+    assert json.loads((results / "a.json").read_text()) == {"old": 1}

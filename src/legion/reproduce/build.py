@@ -226,10 +226,26 @@ def build(
 
 def copy_results(sweep_results: Path, results: Path) -> None:
     """The gathered summaries, records and index of a sweep, copied to where they are
-    committed."""
+    committed. A trial that the results folder already holds as finished, and that the
+    sweep folder has not finished (a sweep folder started afresh, or one that runs only
+    some of the cells), keeps its committed entry: gathering never drops a result."""
     results.mkdir(parents=True, exist_ok=True)
+    old_index = results / "index.json"
+    kept = {}
+    if old_index.is_file():
+        kept = {
+            t["trial"]: t
+            for t in json.loads(old_index.read_text())["trials"]
+            if t["state"] == "done" and t.get("summary") and (results / t["summary"]).is_file()
+        }
     for f in [*Path(sweep_results).glob("*.json"), *Path(sweep_results).glob("*.csv")]:
-        shutil.copyfile(f, results / f.name)
+        if f.name != "index.json":
+            shutil.copyfile(f, results / f.name)
+    index = json.loads((Path(sweep_results) / "index.json").read_text())
+    index["trials"] = [
+        t if t["state"] == "done" else kept.get(t["trial"], t) for t in index["trials"]
+    ]
+    atomic_write_json(old_index, index)
 
 
 # ---------------------------------------------------------------------- the plan
