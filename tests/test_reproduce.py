@@ -175,6 +175,44 @@ def test_main_tables_are_the_means_and_paired_differences_of_the_summaries(tmp_p
     assert forget.quantity == "LEGION forgetting" and head.ours.endswith(", 3 seeds")
 
 
+def test_main_shows_multitask_mtsac_beside_the_lifelong_methods_as_their_reference(tmp_path):
+    """main reads multitask's MT-SAC trials (not its multi-task LEGION) on main's seeds as a
+    reference row with a paired table against it; nothing of multitask is main's to run."""
+    quick = Path(__file__).resolve().parents[1] / "results" / "quick"
+    mt = [
+        ({"agent": a, "seed": str(s)}, json.loads((quick / f"mt-mtsac-seed{s}.json").read_text()))
+        for a in ("mtsac", "legion")
+        for s in (0, 1, 2)
+    ]
+    gathered(tmp_path, mt, "multitask-cpu")
+    own = gathered(tmp_path, heldout_entries(), "main-cpu")
+    exp = get_experiment("main")
+    entries = collect(exp, "cpu", own)
+    assert [(e.agent, e.seed, e.settings.get("from")) for e in entries][-3:] == [
+        ("mtsac", s, "multitask") for s in (0, 1, 2)
+    ]
+    method, vs_legion, vs_mtsac = exp.tables(entries)
+    rows = {r[0]: r for r in method.rows}
+    mean = np.mean([summary["metrics"]["final_average_success"] for _, summary in mt[:3]])
+    assert rows["mtsac"][2].startswith(f"{mean:.2f} [") and rows["mtsac"][3] == "NA"
+    assert "all tasks at once" in method.note and "mtsac" in [r[0] for r in vs_legion.rows]
+    assert vs_mtsac.title.startswith("Paired against mtsac")
+    assert [r[0] for r in vs_mtsac.rows] == ["legion", "finetune"]
+    legion = [e.final for e in entries if e.agent == "legion"]
+    diff = np.mean(legion) - mean
+    assert vs_mtsac.rows[0][1] == "3" and vs_mtsac.rows[0][2].startswith(f"{diff:.2f} [")
+    assert "mtsac" not in {r.experiment for r in exp.borrows} and exp.reads("multitask")
+    assert "multitask" not in {p.name for p, _ in exp.parts("cpu")}
+    text = Path(build(exp, "cpu", own, tmp_path / "docs", "x")["markdown"]).read_text()
+    assert "multitask's trials of mtsac on the same seeds" in text
+    assert "Not gathered yet" not in text
+    # without multitask's gathered summaries: the lifelong methods alone, and the report says so
+    shutil.rmtree(tmp_path / "multitask-cpu")
+    assert {e.agent for e in collect(exp, "cpu", own)} == {"legion", "finetune"}
+    text = Path(build(exp, "cpu", own, tmp_path / "docs2", "x")["markdown"]).read_text()
+    assert "Not gathered yet" in text and "multitask-cpu" in text
+
+
 def test_the_verdict_at_the_paper_scale_asks_whether_the_paper_lies_in_the_interval():
     base = committed("legion", 0)
     entries = []

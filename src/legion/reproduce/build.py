@@ -100,11 +100,14 @@ def lender_results(results: Path, lender: str, scale: str) -> Path:
 
 
 def missing_lenders(experiment: Experiment, scale: str, results: Path) -> list[Path]:
-    """The lenders' results folders beside ``results`` that hold no gathered sweep yet."""
+    """The lenders' and references' results folders beside ``results`` that hold no gathered
+    sweep yet."""
+    names = [b.experiment for b, _ in experiment.borrowed(scale)]
+    names += [r.experiment for r in experiment.references]
     return [
         folder
-        for b, _ in experiment.borrowed(scale)
-        if not ((folder := lender_results(results, b.experiment, scale)) / "index.json").is_file()
+        for name in dict.fromkeys(names)
+        if not ((folder := lender_results(results, name, scale)) / "index.json").is_file()
     ]
 
 
@@ -124,7 +127,24 @@ def collect(experiment: Experiment, scale: str, results: Path) -> list[Entry]:
                 borrowed.append(Entry(settings, e.summary, e.extras, e.path))
     own = load_entries(results) if (Path(results) / "index.json").is_file() else []
     own = [e for e in own if not experiment.replaced & set(e.settings.items())]
-    return borrowed + own
+    return borrowed + own + references(experiment, scale, results)
+
+
+def references(experiment: Experiment, scale: str, results: Path) -> list[Entry]:
+    """The reference trials (:class:`Reference`) gathered beside ``results``, on this
+    experiment's seeds, each labelled with where it comes from."""
+    seeds = set(experiment.seeds(scale)) if scale in experiment.grids else set()
+    out = []
+    for r in experiment.references:
+        folder = lender_results(results, r.experiment, scale)
+        if not (folder / "index.json").is_file():
+            continue
+        for e in load_entries(folder):
+            value, seed = e.settings.get(r.key), e.settings.get("seed")
+            if value in r.values and seed in seeds:
+                settings = {r.key: value, "seed": seed, "from": r.experiment}
+                out.append(Entry(settings, e.summary, e.extras, e.path))
+    return out
 
 
 def cell_name(entry: Entry) -> str:
@@ -183,7 +203,7 @@ def build(
     spec = experiment.spec(scale)
     missing = [
         f"Not gathered yet: {folder} (run `legion reproduce {folder.name.rsplit('-', 1)[0]}`); "
-        "its cells are missing from the tables."
+        "its trials are missing from the tables."
         for folder in missing_lenders(experiment, scale, results)
     ]
     lent = [
@@ -191,6 +211,11 @@ def build(
         + ", ".join("/".join(v for v in cell.values()) for cell in b.cells.values())
         + " (the same training configuration, so they run once)"
         for b in experiment.borrows
+    ]
+    lent += [
+        f"{r.experiment}'s trials of {', '.join(r.values)} on the same seeds, shown as a "
+        "reference (another training; nothing of it runs in this sweep)"
+        for r in experiment.references
     ]
     report.sections.insert(
         0,

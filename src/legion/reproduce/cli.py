@@ -145,7 +145,7 @@ def _reproduce(args: argparse.Namespace) -> int:
         # summaries too: rebuilt, so that none is left behind the summaries it reads
         for other in EXPERIMENTS.values():
             other_docs = docs.parent / (other.name + docs.name[len(exp.name) :])
-            if other is exp or not any(b.experiment == exp.name for b in other.borrows):
+            if other is exp or not other.reads(exp.name):
                 continue
             if (other_docs / "report.md").is_file():
                 other_results = lender_results(results, other.name, args.scale)

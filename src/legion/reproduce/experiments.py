@@ -129,6 +129,21 @@ class Borrow:
 
 
 @dataclass(frozen=True)
+class Reference:
+    """Trials of another experiment's sweep shown beside this one's as a reference, unchanged:
+    another training than any cell of this grid (multi-task MT-SAC beside the lifelong
+    methods), so nothing of it runs or is priced here and no cell is replaced; the tables
+    read its gathered summaries where they exist."""
+
+    experiment: str
+    """The experiment whose gathered summaries are read (an entry of :data:`EXPERIMENTS`)."""
+    key: str
+    """Its grid key whose values name the trials (e.g. ``agent``)."""
+    values: tuple[str, ...]
+    """The values read; each entry keeps ``key``'s value as its own setting."""
+
+
+@dataclass(frozen=True)
 class Experiment:
     name: str
     title: str
@@ -152,6 +167,13 @@ class Experiment:
     """Variants taken from another experiment's sweep instead of run again."""
     figures: Callable[[list[Entry]], list[FigureItem]] | None = None
     """Figures of the experiment's own, beside its tables."""
+    references: tuple[Reference, ...] = ()
+    """Another experiment's trials shown beside this one's (:class:`Reference`)."""
+
+    def reads(self, other: str) -> bool:
+        """Whether this experiment's tables read ``other``'s gathered summaries (as borrowed
+        cells or as references), so that its report is rebuilt when those change."""
+        return any(b.experiment == other for b in (*self.borrows, *self.references))
 
     def spec(self, scale: str) -> SweepSpec:
         """The sweep this experiment runs at ``scale``: its grid without the cells it
@@ -315,18 +337,31 @@ def _paired_table(title: str, groups: dict[str, list[Entry]], ref: str) -> Table
 # ---------------------------------------------------------------------- main
 
 
+#: The multi-task reference of the lifelong methods: trained on every task of the stream at
+#: once, so what a lifelong method would like to reach (the ``multitask`` recipe's trials).
+MT_REFERENCE = "mtsac"
+
+
 def _main_tables(entries: list[Entry]) -> list[Table]:
     groups = by(entries, lambda e: e.agent)
+    reference = (
+        f" {MT_REFERENCE}: trained on all tasks at once (multitask's trials of the same seeds "
+        "and layouts), its final average success in the P(T) column; no forgetting or "
+        "transfer without a stream."
+        if MT_REFERENCE in groups
+        else ""
+    )
     out = [
         _method_table(
             "Every method on the stream",
             groups,
             "Mean over seeds with a 95 % percentile-bootstrap interval; P(T) is the final "
-            "average success (eq. (1)), forgetting and forward transfer eqs. (2)-(3).",
+            "average success (eq. (1)), forgetting and forward transfer eqs. (2)-(3)." + reference,
         )
     ]
     p = _paired_table("Paired against LEGION", groups, "legion")
-    return out + ([p] if p else []) + _mechanism_tables(groups)
+    m = _paired_table(f"Paired against {MT_REFERENCE} (all tasks at once)", groups, MT_REFERENCE)
+    return out + [t for t in (p, m) if t is not None] + _mechanism_tables(groups)
 
 
 def _mechanism_tables(groups: dict[str, list[Entry]]) -> list[Table]:
@@ -1023,6 +1058,7 @@ EXPERIMENTS: dict[str, Experiment] = {
             reference="legion",
             figures=_mechanism_figures(lambda e: e.agent),
             claim="P(T) 0.84, forgetting 0.00",
+            references=(Reference("multitask", "agent", (MT_REFERENCE,)),),
         ),
         Experiment(
             "orders",
