@@ -217,13 +217,20 @@ def ray_cluster():
     ray_cli = shutil.which("ray", path=str(Path(sys.executable).parent)) or shutil.which("ray")
     if ray_cli is None:
         pytest.skip("no `ray` command (pip install ray)")
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
     env = {**os.environ, "RAY_worker_niceness": "0"}
-    start = [ray_cli, "start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}"]
-    start += ["--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats"]
-    subprocess.run(start, env=env, check=True, capture_output=True, timeout=120)
+    for _attempt in range(3):  # a loaded machine can be slow to free the last instance's ports
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+        start = [ray_cli, "start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}"]
+        start += ["--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats"]
+        done = subprocess.run(start, env=env, capture_output=True, text=True, timeout=180)
+        if done.returncode == 0:
+            break
+        subprocess.run([ray_cli, "stop"], capture_output=True, timeout=120)
+        time.sleep(5)
+    else:
+        pytest.fail(f"`{' '.join(start)}` failed 3 times; last output:\n{done.stdout}{done.stderr}")
     try:
         yield f"127.0.0.1:{port}"
     finally:
