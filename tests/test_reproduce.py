@@ -445,7 +445,7 @@ def test_building_a_lender_rebuilds_the_reports_that_borrow_from_it(tmp_path):
         text=True,
         check=True,
     )
-    assert "remedies/report.html (it borrows main's trials)" in proc.stdout
+    assert "remedies/report.html (it reads main's trials)" in proc.stdout
     assert stale.read_text() == (repo / "docs" / "results" / "remedies" / "report.md").read_text()
     assert not (tmp_path / "docs" / "results" / "ablations").exists()  # never built
 
@@ -489,6 +489,14 @@ def test_the_overview_lists_every_experiment_and_the_built_headlines(tmp_path):
     assert [r[1] for r in main_rows] == ["LEGION P(T)", "LEGION forgetting"]
     assert all(r[4].startswith("not comparable") and r[2] in ("0.84", "0.00") for r in main_rows)
     assert "| `main` (cpu) | LEGION P(T) | 0.84 |" in text
+    # an experiment built from trials without a headline quantity (multitask, MT-SAC alone)
+    mtsac = [({"agent": "mtsac", "seed": "0"}, committed("finetune", 0))]
+    build(
+        get_experiment("multitask"), "cpu", gathered(tmp_path, mtsac, "mt"), docs / "multitask", "x"
+    )
+    assert ["`multitask`", "Multi-task", "LEGION 0.94", "not run yet", "not measured"] in (
+        overview_rows(docs)
+    )
 
 
 def test_a_section_block_of_an_experiments_tables_is_filled_from_its_build(tmp_path):

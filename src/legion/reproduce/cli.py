@@ -151,7 +151,7 @@ def _reproduce(args: argparse.Namespace) -> int:
                 other_results = lender_results(results, other.name, args.scale)
                 other_command = f"legion reproduce {other.name} --scale {args.scale} --build-only"
                 done = build(other, args.scale, other_results, other_docs, other_command)
-                print(f"report: {done['html']} (it borrows {exp.name}'s trials)")
+                print(f"report: {done['html']} (it reads {exp.name}'s trials)")
         if update_page(Path(args.page), docs.parent):
             print(f"{args.page}: its opening table now includes {exp.name} ({args.scale})")
     return 0

@@ -42,7 +42,8 @@ def headline_file(docs_results: Path, name: str, scale: str) -> Path:
 
 def overview_rows(docs_results: Path) -> list[list[str]]:
     """One row per headline quantity of every experiment and scale that has been built, and
-    one "not run yet" row per experiment that has not."""
+    one "not run yet" row per experiment that has none (not built, or built from trials that
+    measure none of its headline quantities yet, e.g. multitask without LEGION)."""
     rows = []
     for name, exp in EXPERIMENTS.items():
         found = False
@@ -50,8 +51,9 @@ def overview_rows(docs_results: Path) -> list[list[str]]:
             f = headline_file(docs_results, name, scale)
             if not f.is_file():
                 continue
-            found = True
-            for r in json.loads(f.read_text())["rows"]:
+            lines = json.loads(f.read_text())["rows"]
+            found = found or bool(lines)
+            for r in lines:
                 rows.append([f"`{name}` ({scale})", r["quantity"], r["paper"], r["ours"]])
                 rows[-1].append(r["verdict"])
         if not found:
