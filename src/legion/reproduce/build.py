@@ -111,40 +111,41 @@ def missing_lenders(experiment: Experiment, scale: str, results: Path) -> list[P
     ]
 
 
+def _read_from(
+    folder: Path, source: str, key: str, values: set[str], seeds: set[str], cells: dict
+) -> list[Entry]:
+    """Another experiment's gathered entries (in ``folder``, none if not gathered) whose
+    ``key`` is one of ``values`` on ``seeds``, relabelled with ``cells[value]`` (the reader's
+    settings of that trial) and where they come from."""
+    if not (folder / "index.json").is_file():
+        return []
+    out = []
+    for e in load_entries(folder):
+        value, seed = e.settings.get(key), e.settings.get("seed")
+        if value in values and seed in seeds:
+            settings = {**cells[value], "seed": seed, "from": source}
+            out.append(Entry(settings, e.summary, e.extras, e.path))
+    return out
+
+
 def collect(experiment: Experiment, scale: str, results: Path) -> list[Entry]:
     """The experiment's entries: first those it borrows (:class:`Borrow`) from the lenders'
     gathered summaries beside ``results``, relabelled as its cells, then its own (none where
-    ``results`` holds no gathered sweep; an own entry of a cell now borrowed is left out)."""
+    ``results`` holds no gathered sweep; an own entry of a cell now borrowed is left out),
+    then its references (:class:`Reference`) on its seeds."""
     borrowed = []
     for b, only in experiment.borrowed(scale):
-        lender = lender_results(results, b.experiment, scale)
-        if not (lender / "index.json").is_file():
-            continue
-        for e in load_entries(lender):
-            value, seed = e.settings.get(b.key), e.settings.get("seed")
-            if value in only[b.key] and seed in only["seed"]:
-                settings = {**b.cells[value], "seed": seed, "from": b.experiment}
-                borrowed.append(Entry(settings, e.summary, e.extras, e.path))
+        folder = lender_results(results, b.experiment, scale)
+        borrowed += _read_from(folder, b.experiment, b.key, only[b.key], only["seed"], b.cells)
     own = load_entries(results) if (Path(results) / "index.json").is_file() else []
     own = [e for e in own if not experiment.replaced & set(e.settings.items())]
-    return borrowed + own + references(experiment, scale, results)
-
-
-def references(experiment: Experiment, scale: str, results: Path) -> list[Entry]:
-    """The reference trials (:class:`Reference`) gathered beside ``results``, on this
-    experiment's seeds, each labelled with where it comes from."""
     seeds = set(experiment.seeds(scale)) if scale in experiment.grids else set()
-    out = []
+    references = []
     for r in experiment.references:
         folder = lender_results(results, r.experiment, scale)
-        if not (folder / "index.json").is_file():
-            continue
-        for e in load_entries(folder):
-            value, seed = e.settings.get(r.key), e.settings.get("seed")
-            if value in r.values and seed in seeds:
-                settings = {r.key: value, "seed": seed, "from": r.experiment}
-                out.append(Entry(settings, e.summary, e.extras, e.path))
-    return out
+        cells = {v: {r.key: v} for v in r.values}
+        references += _read_from(folder, r.experiment, r.key, set(r.values), seeds, cells)
+    return borrowed + own + references
 
 
 def cell_name(entry: Entry) -> str:
