@@ -143,6 +143,8 @@ def test_a_run_records_its_protocol_layouts_and_stretches(tmp_path):
     assert (second["first_step"], second["last_step"], second["threads"]) == (600, 1200, 2)
     for stretch in (first, second):
         assert stretch["cpu_model"] and stretch["start"] <= stretch["end"]
+        assert stretch["cpus"] >= 1 and stretch["load_samples"] >= 1
+        assert 0.0 <= stretch["load_mean"] <= stretch["load_max"]
     commit = summary["provenance"]["commit"]
     assert commit is None or len(commit) == 40
     assert summary["provenance"]["train_clock_version"] == 2
@@ -150,6 +152,21 @@ def test_a_run_records_its_protocol_layouts_and_stretches(tmp_path):
     assert all(
         set(e["train_layout_success"]) == {"reach", "drawer-close"} for e in summary["evals"]
     )
+
+
+def test_a_stretch_keeps_the_mean_and_maximum_of_its_load_samples():
+    """The machine's load, sampled at each evaluation: running mean and maximum, and a
+    platform without a load average leaves the stretch as it was."""
+    from legion.train.provenance import machine_load, sample_load, start_stretch
+
+    stretch = start_stretch(0, threads=1, device="cpu")
+    assert "load_samples" not in stretch
+    for load in (1.0, 3.0, 2.0):
+        stretch = sample_load(stretch, load)
+    assert (stretch["load_samples"], stretch["load_mean"], stretch["load_max"]) == (3, 2.0, 3.0)
+    assert sample_load(stretch, None) == stretch and sample_load(stretch, float("nan")) == stretch
+    load = machine_load()
+    assert load is None or load >= 0.0
 
 
 @pytest.mark.slow  # all 50 tasks, about 25 s a mode

@@ -34,6 +34,7 @@ from numpy.typing import ArrayLike
 
 from legion.errors import LegionError
 from legion.metrics._validate import as_float_array, json_number
+from legion.metrics.aggregate import DEFAULT_REPS
 
 __all__ = [
     "Estimate",
@@ -42,10 +43,6 @@ __all__ = [
     "paired_difference",
     "probability_of_improvement",
 ]
-
-#: Bootstrap replications used by the report (rliable's default is 50,000; 2,000 keeps a report
-#: of many methods fast while its 95 % interval ends move by about 0.01 between seeds).
-DEFAULT_REPS = 2_000
 
 
 @dataclass(frozen=True)

@@ -56,9 +56,6 @@ __all__ = [
     "window_matrix_metrics",
 ]
 
-#: Bootstrap resamples for the seed summaries of the report (only mean and std are shown).
-_BOOTSTRAP = 1000
-
 
 @dataclass(frozen=True)
 class Table:
@@ -105,7 +102,7 @@ def fmt_ci(estimate: Estimate | SeedSummary, digits: int = 2) -> str:
 
 
 def _aggregate(values: np.ndarray) -> SeedSummary:
-    return aggregate_seeds(values, n_bootstrap=_BOOTSTRAP)
+    return aggregate_seeds(values)
 
 
 def is_square(run: RunRecord) -> bool:

@@ -46,8 +46,6 @@ SCALES = ("cpu", "paper")
 #: The preset and tasks of the ``cpu`` scale (the ``cpu`` preset's stream).
 CPU_PRESET = "cpu"
 CPU_TASKS = CPU_STREAM
-#: Bootstrap replications of the tables' intervals (seeded: rebuilt tables are identical).
-REPS = 2_000
 
 
 @dataclass(frozen=True)
@@ -266,7 +264,7 @@ def by(entries: list[Entry], key: Callable[[Entry], str]) -> dict[str, list[Entr
 
 def ci(values: list[float]):
     """Mean and 95 % percentile-bootstrap interval over seeds (seeded)."""
-    return aggregate_seeds(np.asarray(values, dtype=float), n_bootstrap=REPS)
+    return aggregate_seeds(np.asarray(values, dtype=float))
 
 
 def paired(a: list[Entry], b: list[Entry], value: Callable[[Entry], float]):
@@ -275,7 +273,7 @@ def paired(a: list[Entry], b: list[Entry], value: Callable[[Entry], float]):
     seeds = sorted(set(sa) & set(sb))
     if not seeds:
         return None, seeds
-    return paired_difference([sa[s] for s in seeds], [sb[s] for s in seeds], reps=REPS), seeds
+    return paired_difference([sa[s] for s in seeds], [sb[s] for s in seeds]), seeds
 
 
 def forgetting(e: Entry) -> float:

@@ -43,7 +43,6 @@ QUANTITIES = (
     ("cos_actor", "cos actor"),
     ("cos_critic", "cos critic"),
 )
-REPS = 2_000
 
 
 def with_age(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -92,7 +91,7 @@ def _finite(values: Iterable[Any]) -> list[float]:
 
 
 def _ci(values: list[float]):
-    return aggregate_seeds(np.asarray(values, dtype=float), n_bootstrap=REPS)
+    return aggregate_seeds(np.asarray(values, dtype=float))
 
 
 def aged(entries: Iterable[Entry]) -> dict[int, list[dict[str, Any]]]:
@@ -180,7 +179,7 @@ def probe_table(groups: dict[str, list[Entry]]) -> Table | None:
         if not pairs:
             continue
         own, other = [p[0] for p in pairs], [p[1] for p in pairs]
-        d = paired_difference(own, other, reps=REPS)
+        d = paired_difference(own, other)
         rows.append(
             [
                 name,

@@ -45,7 +45,13 @@ from legion.train.checkpoint import CheckpointWriter, latest_checkpoint, load_ch
 from legion.train.clock import TRAIN_CLOCK_VERSION, RunClock, TrainStats
 from legion.train.config import TrainConfig
 from legion.train.diagnostics import Diagnostics
-from legion.train.provenance import close_stretch, git_state, start_stretch
+from legion.train.provenance import (
+    close_stretch,
+    git_state,
+    machine_load,
+    sample_load,
+    start_stretch,
+)
 from legion.train.rundir import RunFolder
 from legion.train.signals import StopRequest, TrainingStopped
 
@@ -441,6 +447,7 @@ class Learner:
                 self._stop_if_asked(path)
 
     def _evaluate_now(self, visit: TaskVisit, end_of_task: bool) -> None:
+        self.stretches[-1] = sample_load(self.stretches[-1], machine_load())
         res = self.evaluate()
         train = None if self.train_evaluator is None else self.evaluate(self.train_evaluator)
         record = {

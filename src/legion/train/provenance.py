@@ -3,7 +3,9 @@
 A run can be stopped and resumed on another machine, with another thread count, or on newer
 code; a seed is bit-identical only on the same CPU and thread count. So every run records its
 *stretches*: for each uninterrupted piece, the first and last env step, the threads, the
-device, the CPU model, the start and end time and the code's git commit. The summary carries
+device, the CPU model, the start and end time, the code's git commit, and the machine's load
+average sampled at every evaluation (how busy the machine was: wall time grows with it,
+process CPU time barely does). The summary carries
 them with the evaluation protocol and the definition version of the training clock, so that a
 report can refuse to average what was measured differently.
 """
@@ -12,6 +14,8 @@ from __future__ import annotations
 
 import datetime as dt
 import functools
+import math
+import os
 import platform
 import subprocess
 from pathlib import Path
@@ -74,6 +78,7 @@ def start_stretch(step: int, *, threads: int, device: str) -> dict[str, Any]:
         "threads": int(threads),
         "device": str(device),
         "cpu_model": cpu_model(),
+        "cpus": os.cpu_count(),
         "start": now(),
         "end": None,
         **git_state(),
@@ -83,3 +88,28 @@ def start_stretch(step: int, *, threads: int, device: str) -> dict[str, Any]:
 def close_stretch(stretch: dict[str, Any], step: int) -> dict[str, Any]:
     """``stretch`` brought up to env step ``step``, ending now (a copy)."""
     return {**stretch, "last_step": int(step), "end": now()}
+
+
+def machine_load() -> float | None:
+    """The machine's 1-minute load average (runnable processes, ``os.getloadavg``), or
+    ``None`` where the platform has none."""
+    try:
+        return float(os.getloadavg()[0])
+    except (AttributeError, OSError):
+        return None
+
+
+def sample_load(stretch: dict[str, Any], load: float | None) -> dict[str, Any]:
+    """``stretch`` with one more sample of the machine's load (a copy): ``load_samples``,
+    ``load_mean`` and ``load_max`` over the samples so far. A load near the machine's
+    ``cpus`` means every core was busy; above it, processes waited for a core."""
+    if load is None or not math.isfinite(load):
+        return dict(stretch)
+    n = int(stretch.get("load_samples", 0))
+    mean = float(stretch.get("load_mean", 0.0))
+    return {
+        **stretch,
+        "load_samples": n + 1,
+        "load_mean": round((mean * n + load) / (n + 1), 3),
+        "load_max": round(max(float(stretch.get("load_max", load)), load), 3),
+    }
