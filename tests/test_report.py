@@ -680,3 +680,16 @@ def test_paired_comparisons_of_the_committed_quick_seeds():
     d = paired_difference(final["legion"], final["finetune"])
     assert rows[1][2] == f"{d.value:.2f} [{d.ci_low:.2f}, {d.ci_high:.2f}]"
     assert rows[1][5] == ("inside the noise" if d.inside_noise else rows[1][5])
+
+
+def test_a_run_line_names_the_machine_load_its_stretches_sampled():
+    """Weighted by samples across stretches, with the peak and the CPU count; runs recorded
+    without a load say nothing about it."""
+    from legion.report.build import _load_text
+
+    stretches = [
+        {"cpus": 2, "load_samples": 3, "load_mean": 2.0, "load_max": 2.5},
+        {"cpus": 2, "load_samples": 1, "load_mean": 4.0, "load_max": 4.0},
+    ]
+    assert _load_text(stretches) == ", machine load 2.5 (max 4.0) on 2 CPUs"
+    assert _load_text([{"cpu_model": "AMD EPYC"}]) == ""

@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from legion.errors import LegionError
 from legion.report import knowledge as kn
@@ -74,8 +75,22 @@ def _run_line(run: RunRecord) -> str:
     return (
         f"{run.source}: {run.agent}, seed {run.seed}, {stream}, {run.steps_per_task:,} steps per "
         f"task, {run.global_step:,} env steps, {run.train_seconds:.0f} s training; evaluated on "
-        f"{where}{z}{commit}{dirty}{where_run}"
+        f"{where}{z}{commit}{dirty}{where_run}{_load_text(prov.get('stretches', []))}"
     )
+
+
+def _load_text(stretches: Sequence[Mapping[str, Any]]) -> str:
+    """How busy the machine was while the run trained: the mean and maximum of the load
+    averages its stretches sampled (:func:`legion.train.provenance.sample_load`), beside the
+    machine's CPU count; empty for runs recorded without them."""
+    sampled = [s for s in stretches if s.get("load_samples")]
+    if not sampled:
+        return ""
+    n = sum(int(s["load_samples"]) for s in sampled)
+    mean = sum(float(s["load_mean"]) * int(s["load_samples"]) for s in sampled) / n
+    peak = max(float(s["load_max"]) for s in sampled)
+    cpus = sorted({str(s.get("cpus")) for s in sampled})
+    return f", machine load {mean:.1f} (max {peak:.1f}) on {'/'.join(cpus)} CPUs"
 
 
 def _figure(
