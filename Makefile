@@ -20,7 +20,7 @@ DEMO_RUN := runs/quick-$(shell date +%Y%m%d-%H%M%S)
 
 demo: $(STAMP)
 	@echo "make demo: LEGION learns reach, drawer-close and handle-press one after another;"
-	@echo "about half an hour on a 2-core CPU (up to an hour on a slow one), then an HTML report."
+	@echo "about half an hour on a 2-core CPU (longer on a slower one), then an HTML report."
 	$(BIN)/legion check-env reach --episodes 3
 	$(BIN)/legion train --preset quick --out $(DEMO_RUN)
 	$(BIN)/legion report $(DEMO_RUN) --out $(DEMO_RUN)/report --no-progress
