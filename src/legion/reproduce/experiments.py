@@ -996,7 +996,7 @@ def _long_horizon_headline(entries: list[Entry], scale: str) -> list[HeadlineRow
                     "long-horizon",
                     f"{name} {command!r} ({legion[0].extras['compose']['order']} order)",
                     "shown on a robot (videos); no rate",
-                    fmt_ci(est),
+                    ours(est, len(legion)),
                     "not comparable (the paper gives demonstrations, not a success rate)",
                 )
             )
