@@ -6,6 +6,8 @@ from scipy import stats
 
 from legion.errors import LegionError
 from legion.metrics import (
+    improvement_probability,
+    interquartile_mean,
     interval_estimates,
     paired_difference,
     probability_of_improvement,
@@ -54,6 +56,45 @@ def test_probability_of_improvement_of_a_dominating_method_is_one():
     assert est.value == pytest.approx(1.0)
     same = probability_of_improvement(SCORES, SCORES, reps=200)
     assert same.value == pytest.approx(0.5)
+
+
+def test_the_interquartile_mean_is_rliables_value():
+    from rliable import metrics
+
+    rng = np.random.default_rng(1)
+    for shape in ((5, 4), (3, 1), (1, 1), (7, 3)):
+        x = rng.integers(0, 11, shape) / 10
+        assert interquartile_mean(x) == metrics.aggregate_iqm(x)
+    # by hand: of 8 scores the two lowest and two highest are cut
+    assert interquartile_mean(np.array([[0.0, 9.0], [1.0, 8.0], [2.0, 3.0], [4.0, 5.0]])) == 3.5
+
+
+def test_the_probability_of_improvement_is_rliables_value_with_ties_and_unequal_runs():
+    from rliable import library, metrics
+
+    rng = np.random.default_rng(0)
+    for runs_x, runs_y, tasks in ((5, 5, 4), (3, 7, 1), (1, 2, 6)):
+        # success rates in tenths: ties between runs and between methods are common
+        x = rng.integers(0, 11, (runs_x, tasks)) / 10
+        y = rng.integers(0, 11, (runs_y, tasks)) / 10
+        assert improvement_probability(x, y) == metrics.probability_of_improvement(x, y)
+    # by hand: task 0 wins 2 of 4 pairs and ties 1, task 1 ties 2 and wins 1
+    x, y = np.array([[1.0, 0.5], [0.5, 1.0]]), np.array([[0.0, 0.5], [1.0, 1.0]])
+    assert improvement_probability(x, y) == (2.5 / 4 + 2 / 4) / 2
+    # and the interval is rliable's own bootstrap of rliable's own metric
+    est = probability_of_improvement(SCORES + 0.05, SCORES[::-1], reps=300, seed=4)
+    np.random.seed(4)  # noqa: NPY002
+    points, ci = library.get_interval_estimates(
+        {"pair": [SCORES + 0.05, SCORES[::-1]]},
+        lambda a, b: np.array([metrics.probability_of_improvement(a, b)]),
+        reps=300,
+        random_state=np.random.RandomState(4),
+    )
+    assert (est.value, est.ci_low, est.ci_high) == (
+        points["pair"][0],
+        ci["pair"][0, 0],
+        ci["pair"][1, 0],
+    )
 
 
 def test_paired_bootstrap_matches_the_hand_computed_distribution():

@@ -165,6 +165,11 @@ def test_a_stretch_keeps_the_mean_and_maximum_of_its_load_samples():
         stretch = sample_load(stretch, load)
     assert (stretch["load_samples"], stretch["load_mean"], stretch["load_max"]) == (3, 2.0, 3.0)
     assert sample_load(stretch, None) == stretch and sample_load(stretch, float("nan")) == stretch
+    # the running mean is not rounded on the way, so many samples keep the exact mean
+    loads = [0.1234 + 0.0007 * i for i in range(400)]
+    for load in loads:
+        stretch = sample_load(stretch, load)
+    assert stretch["load_mean"] == pytest.approx((6.0 + sum(loads)) / 403, abs=1e-9)
     load = machine_load()
     assert load is None or load >= 0.0
 

@@ -69,6 +69,8 @@ if TYPE_CHECKING:
     from legion.metrics.statistics import (
         Estimate,
         PairedDifference,
+        improvement_probability,
+        interquartile_mean,
         interval_estimates,
         paired_difference,
         probability_of_improvement,
@@ -108,6 +110,8 @@ _EXPORTS = {
     "zero_shot_success": "lifelong",
     "Estimate": "statistics",
     "PairedDifference": "statistics",
+    "improvement_probability": "statistics",
+    "interquartile_mean": "statistics",
     "interval_estimates": "statistics",
     "paired_difference": "statistics",
     "probability_of_improvement": "statistics",
@@ -116,6 +120,8 @@ _EXPORTS = {
 __all__ = [
     "Estimate",
     "PairedDifference",
+    "improvement_probability",
+    "interquartile_mean",
     "interval_estimates",
     "paired_difference",
     "probability_of_improvement",

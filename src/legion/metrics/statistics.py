@@ -39,6 +39,8 @@ from legion.metrics.aggregate import DEFAULT_REPS
 __all__ = [
     "Estimate",
     "PairedDifference",
+    "improvement_probability",
+    "interquartile_mean",
     "interval_estimates",
     "paired_difference",
     "probability_of_improvement",
@@ -138,7 +140,7 @@ def interval_estimates(
         raise LegionError("no scores given")
 
     def aggregate(x: np.ndarray) -> np.ndarray:
-        return np.array([metrics.aggregate_mean(x), metrics.aggregate_iqm(x)])
+        return np.array([metrics.aggregate_mean(x), interquartile_mean(x)])
 
     points, intervals = _estimates(library, data, aggregate, reps, confidence, seed)
     out = {}
@@ -151,6 +153,34 @@ def interval_estimates(
     return out
 
 
+def interquartile_mean(scores: np.ndarray) -> float:
+    """The interquartile mean (IQM) of all runs × tasks scores: the mean of what is left
+    after a quarter of the scores, ``int(0.25 · n)``, is cut from each end.
+
+    The value of rliable's ``metrics.aggregate_iqm`` (``scipy.stats.trim_mean`` at 0.25),
+    computed the same way (a partition, then the mean of the middle) without scipy's
+    per-call argument handling, which dominates inside a bootstrap; the tests hold the two
+    equal."""
+    flat = np.ravel(scores)
+    low = int(0.25 * flat.size)
+    high = flat.size - low
+    return float(np.mean(np.partition(flat, (low, high - 1))[low:high]))
+
+
+def improvement_probability(x: np.ndarray, y: np.ndarray) -> float:
+    """P(X > Y) of two ``(runs, tasks)`` score matrices: on each task, the share of the
+    (run of X, run of Y) pairs where X scores higher, ties counting one half (the
+    Mann–Whitney U statistic over ``runs_x · runs_y``), averaged over tasks.
+
+    The value of rliable's ``metrics.probability_of_improvement`` (Agarwal et al. 2021),
+    which computes it task by task through ``scipy.stats.mannwhitneyu``; this counts the
+    pairs at once, about a hundred times faster inside a bootstrap of thousands of
+    resamples, and the tests hold it equal to rliable's on matrices with ties."""
+    diff = x[:, None, :] - y[None, :, :]  # (runs_x, runs_y, tasks)
+    wins = (diff > 0).sum(axis=(0, 1)) + 0.5 * (diff == 0).sum(axis=(0, 1))
+    return float(np.mean(wins / (x.shape[0] * y.shape[0])))
+
+
 def probability_of_improvement(
     x: ArrayLike,
     y: ArrayLike,
@@ -160,15 +190,16 @@ def probability_of_improvement(
     seed: int = 0,
 ) -> Estimate:
     """P(X > Y) of two methods' ``(runs, tasks)`` scores (rliable's
-    ``probability_of_improvement``) with its stratified-bootstrap interval."""
-    library, metrics = _rliable()
+    ``probability_of_improvement``, computed by :func:`improvement_probability`) with its
+    stratified-bootstrap interval."""
+    library, _ = _rliable()
     sx, sy = _scores(x, "x"), _scores(y, "y")
     if sx.shape[1] != sy.shape[1]:
         raise LegionError(f"x and y must score the same tasks, got {sx.shape[1]} and {sy.shape[1]}")
     points, intervals = _estimates(
         library,
         {"pair": [sx, sy]},
-        lambda a, b: np.array([metrics.probability_of_improvement(a, b)]),
+        lambda a, b: np.array([improvement_probability(a, b)]),
         reps,
         confidence,
         seed,

@@ -262,11 +262,6 @@ def by(entries: list[Entry], key: Callable[[Entry], str]) -> dict[str, list[Entr
     return {k: sorted(v, key=lambda e: e.seed) for k, v in out.items()}
 
 
-def ci(values: list[float]):
-    """Mean and 95 % percentile-bootstrap interval over seeds (seeded)."""
-    return aggregate_seeds(np.asarray(values, dtype=float))
-
-
 def paired(a: list[Entry], b: list[Entry], value: Callable[[Entry], float]):
     """The paired difference a − b over the seeds both have (None without a shared seed)."""
     sa, sb = {e.seed: value(e) for e in a}, {e.seed: value(e) for e in b}
@@ -304,9 +299,9 @@ def _method_table(title: str, groups: dict[str, list[Entry]], note: str) -> Tabl
             [
                 name,
                 str(len(es)),
-                fmt_ci(ci([e.final for e in es])),
-                fmt_ci(ci([forgetting(e) for e in es])),
-                fmt_ci(ci([e.loop_metric("mean_forward_transfer") for e in es])),
+                fmt_ci(aggregate_seeds([e.final for e in es])),
+                fmt_ci(aggregate_seeds([forgetting(e) for e in es])),
+                fmt_ci(aggregate_seeds([e.loop_metric("mean_forward_transfer") for e in es])),
             ]
         )
     header = ["method", "seeds", "P(T)", "forgetting", "forward transfer"]
@@ -387,8 +382,8 @@ def _main_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
     legion = [e for e in entries if e.agent == "legion"]
     if not legion:
         return []
-    final = ci([e.final for e in legion])
-    forget = ci([forgetting(e) for e in legion])
+    final = aggregate_seeds([e.final for e in legion])
+    forget = aggregate_seeds([forgetting(e) for e in legion])
     n = len(legion)
     return [
         HeadlineRow("main", "LEGION P(T)", "0.84", ours(final, n), verdict(0.84, final, scale)),
@@ -425,7 +420,12 @@ def _orders_tables(entries: list[Entry]) -> list[Table]:
     for name, es in _orders_groups(entries).items():
         order = name.split(", ")[1]
         rows.append(
-            [name, str(len(es)), fmt_ci(ci([e.final for e in es])), str(ORDER_PAPER[order])]
+            [
+                name,
+                str(len(es)),
+                fmt_ci(aggregate_seeds([e.final for e in es])),
+                str(ORDER_PAPER[order]),
+            ]
         )
     note = (
         "P(T) by task order; the paper column is the authors' own LEGION curves (their "
@@ -447,7 +447,7 @@ def _orders_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
         agent, order = name.split(", ")
         if agent != "legion":
             continue
-        est = ci([e.final for e in es])
+        est = aggregate_seeds([e.final for e in es])
         paper = ORDER_PAPER[order]
         out.append(
             HeadlineRow(
@@ -486,7 +486,8 @@ def _fewshot_tables(entries: list[Entry]) -> list[Table]:
     rows = []
     for name, es in by(entries, lambda e: e.agent).items():
         rows.append(
-            [name, str(len(es))] + [fmt_ci(ci([improvement(e, p) for e in es]), 1) for p in pairs]
+            [name, str(len(es))]
+            + [fmt_ci(aggregate_seeds([improvement(e, p) for e in es]), 1) for p in pairs]
         )
     note = (
         "Eq. (4)'s improvement (%) between exposures of each task, averaged over the tasks of a "
@@ -504,7 +505,7 @@ def _fewshot_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
     for pair, paper in FEWSHOT_PAPER.items():
         if not legion or pair not in _fewshot_pairs(legion):
             continue
-        est = ci([improvement(e, pair) for e in legion])
+        est = aggregate_seeds([improvement(e, pair) for e in legion])
         out.append(
             HeadlineRow(
                 "fewshot",
@@ -571,9 +572,9 @@ def _loop_tables(entries: list[Entry]) -> list[Table]:
             [
                 name,
                 str(len(es)),
-                fmt_ci(ci([e.loop_metric("final_average_success", 0) for e in es])),
-                fmt_ci(ci([e.loop_metric("final_average_success", 1) for e in es])),
-                fmt_ci(ci([continuity(e) for e in es])),
+                fmt_ci(aggregate_seeds([e.loop_metric("final_average_success", 0) for e in es])),
+                fmt_ci(aggregate_seeds([e.loop_metric("final_average_success", 1) for e in es])),
+                fmt_ci(aggregate_seeds([continuity(e) for e in es])),
             ]
         )
     note = (
@@ -621,7 +622,7 @@ def _loop_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
     legion = [e for e in entries if e.agent == "legion"]
     if not legion:
         return []
-    est = ci([continuity(e) for e in legion])
+    est = aggregate_seeds([continuity(e) for e in legion])
     rows = [
         HeadlineRow(
             "loop-twice",
@@ -637,7 +638,7 @@ def _loop_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
         ("LEGION components added by loop 2", "0 (Fig. 3f)", 0.0, components_added),
     ):
         if known:
-            est = ci([measure(e) for e in known])
+            est = aggregate_seeds([measure(e) for e in known])
             judged = verdict(value, est, scale)
             rows.append(HeadlineRow("loop-twice", quantity, paper, ours(est, len(known)), judged))
     return rows
@@ -748,7 +749,10 @@ def _remedy_goal_table(groups: dict[str, list[Entry]]) -> Table | None:
         met = "met" if ok else f"not met (by {abs(gap):.2f})"
         rows.append([name, target, ours(est, n), met])
 
-    final, forget = ci([e.final for e in es]), ci([forgetting(e) for e in es])
+    final, forget = (
+        aggregate_seeds([e.final for e in es]),
+        aggregate_seeds([forgetting(e) for e in es]),
+    )
     threshold(
         f"P(T) of {best}",
         f"≥ {GOAL_FINAL:.2f}",
@@ -776,7 +780,7 @@ def _remedy_goal_table(groups: dict[str, list[Entry]]) -> Table | None:
         rows.append([f"{best} − {ref}, paired", "interval above 0", ours(d, len(seeds)), met])
     if "finetune" in groups:
         ft = groups["finetune"]
-        f = ci([forgetting(e) for e in ft])
+        f = aggregate_seeds([forgetting(e) for e in ft])
         threshold(
             "fine-tuning's forgetting",
             f"≥ {GOAL_FINETUNE_FORGETTING:.2f}",
@@ -861,7 +865,10 @@ def _remedy_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
     if best is None:
         return []
     es = groups[best]
-    final, forget = ci([e.final for e in es]), ci([forgetting(e) for e in es])
+    final, forget = (
+        aggregate_seeds([e.final for e in es]),
+        aggregate_seeds([forgetting(e) for e in es]),
+    )
     return [
         HeadlineRow(
             "remedies",
@@ -885,7 +892,7 @@ def _remedy_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
 
 def _multitask_tables(entries: list[Entry]) -> list[Table]:
     rows = [
-        [name, str(len(es)), fmt_ci(ci([e.final for e in es]))]
+        [name, str(len(es)), fmt_ci(aggregate_seeds([e.final for e in es]))]
         for name, es in by(entries, lambda e: e.agent).items()
     ]
     note = "Average success over the tasks at the end of training; paper (LEGION): 0.94."
@@ -896,7 +903,7 @@ def _multitask_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
     legion = [e for e in entries if e.agent == "legion"]
     if not legion:
         return []
-    est = ci([e.final for e in legion])
+    est = aggregate_seeds([e.final for e in legion])
     return [
         HeadlineRow(
             "multitask", "LEGION final success", "0.94", fmt_ci(est), verdict(0.94, est, scale)
@@ -932,9 +939,9 @@ def _long_horizon_tables(entries: list[Entry]) -> list[Table]:
                     order,
                     agent,
                     str(len(group)),
-                    fmt_ci(ci([d["command_success_rate"] for d in data])),
-                    fmt_ci(ci([d["subtask_success"] for d in data])),
-                    fmt_ci(ci([fresh_rate(d["steps"]) for d in data])),
+                    fmt_ci(aggregate_seeds([d["command_success_rate"] for d in data])),
+                    fmt_ci(aggregate_seeds([d["subtask_success"] for d in data])),
+                    fmt_ci(aggregate_seeds([fresh_rate(d["steps"]) for d in data])),
                 ]
             )
         expert = es[0].extras["compose"].get("upper_bound")
@@ -955,7 +962,7 @@ def _long_horizon_tables(entries: list[Entry]) -> list[Table]:
             cells = [command, step["task"]]
             for group in agents.values():
                 rates = [fresh_rate([e.extras["compose"]["steps"][i]]) for e in group]
-                cells.append(fmt_ci(ci(rates)))
+                cells.append(fmt_ci(aggregate_seeds(rates)))
             cells.append(f"{fresh_rate([expert['steps'][i]]):.2f}" if expert else "NA")
             per_step.append(cells)
     if not rows:
@@ -989,7 +996,7 @@ def _long_horizon_headline(entries: list[Entry], scale: str) -> list[HeadlineRow
         for method, legion in by(es, method_of).items():
             if not method.startswith("legion"):
                 continue
-            est = ci([e.extras["compose"]["command_success_rate"] for e in legion])
+            est = aggregate_seeds([e.extras["compose"]["command_success_rate"] for e in legion])
             name = "LEGION" if method == "legion" else method
             rows.append(
                 HeadlineRow(

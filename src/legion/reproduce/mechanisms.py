@@ -90,10 +90,6 @@ def _finite(values: Iterable[Any]) -> list[float]:
     return out
 
 
-def _ci(values: list[float]):
-    return aggregate_seeds(np.asarray(values, dtype=float))
-
-
 def aged(entries: Iterable[Entry]) -> dict[int, list[dict[str, Any]]]:
     """Each entry's diagnostics rows with their age (:func:`with_age`), by ``id(entry)``."""
     return {id(e): with_age(e.extras.get("diagnostics", [])) for e in entries}
@@ -132,7 +128,7 @@ def mechanism_table(groups: dict[str, list[Entry]]) -> Table | None:
             for column, _ in QUANTITIES:
                 values = per_seed(es, age, column, by_entry)
                 n = max(n, len(values))
-                cells.append(fmt_ci(_ci(values)) if values else "NA")
+                cells.append(fmt_ci(aggregate_seeds(values)) if values else "NA")
             rows.append([name, str(age), str(n), *cells])
     if not rows:
         return None
@@ -184,8 +180,8 @@ def probe_table(groups: dict[str, list[Entry]]) -> Table | None:
             [
                 name,
                 str(len(pairs)),
-                fmt_ci(_ci(own)),
-                fmt_ci(_ci(other)),
+                fmt_ci(aggregate_seeds(own)),
+                fmt_ci(aggregate_seeds(other)),
                 fmt_ci(d),
                 "inside the noise" if d.ci_low <= 0.0 <= d.ci_high else "outside",
             ]
@@ -221,7 +217,7 @@ def mechanism_figure(groups: dict[str, list[Entry]]) -> bytes | None:
                 values = per_seed(es, age, column, by_entry)
                 if not values:
                     continue
-                est = _ci(values)
+                est = aggregate_seeds(values)
                 xs.append(age)
                 mean.append(float(est.mean))
                 low.append(float(est.ci_low))

@@ -110,6 +110,6 @@ def sample_load(stretch: dict[str, Any], load: float | None) -> dict[str, Any]:
     return {
         **stretch,
         "load_samples": n + 1,
-        "load_mean": round((mean * n + load) / (n + 1), 3),
+        "load_mean": (mean * n + load) / (n + 1),
         "load_max": round(max(float(stretch.get("load_max", load)), load), 3),
     }
