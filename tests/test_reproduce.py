@@ -175,6 +175,39 @@ def test_main_tables_are_the_means_and_paired_differences_of_the_summaries(tmp_p
     assert forget.quantity == "LEGION forgetting" and head.ours.endswith(", 3 seeds")
 
 
+def test_multitask_tables_give_each_task_and_pair_every_method_with_mtsac(tmp_path):
+    """multitask's tables: final success over the tasks and per task, with intervals, and the
+    per-seed difference of each method from MT-SAC on the seeds both ran."""
+    quick = Path(__file__).resolve().parents[1] / "results" / "quick"
+    summaries = {
+        (a, s): json.loads((quick / f"mt-{a}-seed{s}.json").read_text())
+        for a in ("mtsac", "legion")
+        for s in (0, 1, 2)
+    }
+    rows = [({"agent": a, "seed": str(s)}, summary) for (a, s), summary in summaries.items()]
+    exp = get_experiment("multitask")
+    entries = collect(exp, "cpu", gathered(tmp_path, rows[:5]))  # legion: seeds 0 and 1
+    every, vs_mtsac = exp.tables(entries)
+    tasks = list(summaries["mtsac", 0]["metrics"]["final_success"])
+    assert every.header == ["method", "seeds", "final success", *tasks]
+    by_name = {r[0]: r for r in every.rows}
+    reach = np.mean([summaries["mtsac", s]["metrics"]["final_success"][tasks[0]] for s in range(3)])
+    assert by_name["mtsac"][1] == "3" and by_name["mtsac"][3].startswith(f"{reach:.2f}")
+    assert by_name["legion"][1] == "2"
+    assert vs_mtsac.title == "Paired against mtsac" and [r[0] for r in vs_mtsac.rows] == ["legion"]
+    diff = np.mean(
+        [
+            summaries["legion", s]["metrics"]["final_average_success"]
+            - summaries["mtsac", s]["metrics"]["final_average_success"]
+            for s in (0, 1)
+        ]
+    )
+    assert vs_mtsac.rows[0][1] == "2" and vs_mtsac.rows[0][2].startswith(f"{diff:.2f}")
+    # MT-SAC alone: no pair to show
+    alone = collect(exp, "cpu", gathered(tmp_path, rows[:3], "alone"))
+    assert [t.title for t in exp.tables(alone)] == ["All tasks at once"]
+
+
 def test_main_shows_multitask_mtsac_beside_the_lifelong_methods_as_their_reference(tmp_path):
     """main reads multitask's MT-SAC trials (not its multi-task LEGION) on main's seeds as a
     reference row with a paired table against it; nothing of multitask is main's to run."""

@@ -891,12 +891,28 @@ def _remedy_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
 
 
 def _multitask_tables(entries: list[Entry]) -> list[Table]:
+    groups = by(entries, lambda e: e.agent)
+    tasks = list(entries[0].summary["metrics"]["final_success"]) if entries else []
     rows = [
         [name, str(len(es)), fmt_ci(aggregate_seeds([e.final for e in es]))]
-        for name, es in by(entries, lambda e: e.agent).items()
+        + [
+            fmt_ci(
+                aggregate_seeds(
+                    [e.summary["metrics"]["final_success"].get(t, math.nan) for e in es]
+                )
+            )
+            for t in tasks
+        ]
+        for name, es in groups.items()
     ]
-    note = "Average success over the tasks at the end of training; paper (LEGION): 0.94."
-    return [Table("All tasks at once", ["method", "seeds", "final success"], rows, note)]
+    note = (
+        "Average success over the tasks at the end of training (paper, LEGION: 0.94) and each "
+        "task's, on the held-out layouts; 95 % percentile-bootstrap intervals over seeds."
+    )
+    header = ["method", "seeds", "final success", *tasks]
+    tables = [Table("All tasks at once", header, rows, note)]
+    paired_ = _paired_table(f"Paired against {MT_REFERENCE}", groups, MT_REFERENCE)
+    return tables + ([paired_] if paired_ and paired_.rows else [])
 
 
 def _multitask_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
