@@ -454,7 +454,7 @@ def _orders_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
                 "orders",
                 f"LEGION P(T), {order}",
                 f"{paper:.2f}",
-                fmt_ci(est),
+                ours(est, len(es)),
                 verdict(paper, est, scale),
             )
         )
@@ -511,7 +511,7 @@ def _fewshot_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
                 "fewshot",
                 f"LEGION improvement {pair} (%)",
                 f"{paper:.2f}",
-                fmt_ci(est, 1),
+                ours(est, len(legion), 1),
                 verdict(paper, est, scale),
             )
         )
@@ -628,7 +628,7 @@ def _loop_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
             "loop-twice",
             "LEGION success kept into loop 2 (Δ)",
             "≈ 0 (Fig. 3f)",
-            fmt_ci(est),
+            ours(est, len(legion)),
             verdict(0.0, est, scale),
         )
     ]
@@ -922,7 +922,11 @@ def _multitask_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
     est = aggregate_seeds([e.final for e in legion])
     return [
         HeadlineRow(
-            "multitask", "LEGION final success", "0.94", fmt_ci(est), verdict(0.94, est, scale)
+            "multitask",
+            "LEGION final success",
+            "0.94",
+            ours(est, len(legion)),
+            verdict(0.94, est, scale),
         )
     ]
 
