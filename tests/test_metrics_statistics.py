@@ -81,6 +81,10 @@ def test_the_probability_of_improvement_is_rliables_value_with_ties_and_unequal_
     # by hand: task 0 wins 2 of 4 pairs and ties 1, task 1 ties 2 and wins 1
     x, y = np.array([[1.0, 0.5], [0.5, 1.0]]), np.array([[0.0, 0.5], [1.0, 1.0]])
     assert improvement_probability(x, y) == (2.5 / 4 + 2 / 4) / 2
+    # integer scores are compared as numbers (no unsigned wrap-around); tasks must match
+    assert improvement_probability(np.uint8([[0], [1]]), np.uint8([[1], [1]])) == 0.25
+    with pytest.raises(LegionError, match="same tasks"):
+        improvement_probability(np.ones((2, 3)), np.ones((2, 2)))
     # and the interval is rliable's own bootstrap of rliable's own metric
     est = probability_of_improvement(SCORES + 0.05, SCORES[::-1], reps=300, seed=4)
     np.random.seed(4)  # noqa: NPY002

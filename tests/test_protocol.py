@@ -170,6 +170,12 @@ def test_a_stretch_keeps_the_mean_and_maximum_of_its_load_samples():
     for load in loads:
         stretch = sample_load(stretch, load)
     assert stretch["load_mean"] == pytest.approx((6.0 + sum(loads)) / 403, abs=1e-9)
+    # equal samples: the mean is the sample, never above the maximum
+    steady = start_stretch(0, threads=1, device="cpu")
+    for _ in range(30):
+        steady = sample_load(steady, 0.05)
+    assert steady["load_mean"] <= steady["load_max"] == 0.05
+    assert steady["load_mean"] == pytest.approx(0.05)
     load = machine_load()
     assert load is None or load >= 0.0
 

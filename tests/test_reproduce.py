@@ -184,16 +184,23 @@ def test_multitask_tables_give_each_task_and_pair_every_method_with_mtsac(tmp_pa
         for a in ("mtsac", "legion")
         for s in (0, 1, 2)
     }
+    # LEGION's seed 1 made worse on its last task, so that the columns and the sign show
+    tasks = list(summaries["mtsac", 0]["metrics"]["final_success"])
+    worse = summaries["legion", 1]["metrics"]
+    worse["final_success"][tasks[-1]] = 0.25
+    worse["final_average_success"] = float(np.mean(list(worse["final_success"].values())))
     rows = [({"agent": a, "seed": str(s)}, summary) for (a, s), summary in summaries.items()]
     exp = get_experiment("multitask")
     entries = collect(exp, "cpu", gathered(tmp_path, rows[:5]))  # legion: seeds 0 and 1
     every, vs_mtsac = exp.tables(entries)
-    tasks = list(summaries["mtsac", 0]["metrics"]["final_success"])
     assert every.header == ["method", "seeds", "final success", *tasks]
     by_name = {r[0]: r for r in every.rows}
-    reach = np.mean([summaries["mtsac", s]["metrics"]["final_success"][tasks[0]] for s in range(3)])
-    assert by_name["mtsac"][1] == "3" and by_name["mtsac"][3].startswith(f"{reach:.2f}")
-    assert by_name["legion"][1] == "2"
+    assert by_name["mtsac"][1] == "3" and by_name["legion"][1] == "2"
+    for agent, seeds in (("mtsac", (0, 1, 2)), ("legion", (0, 1))):
+        for i, task in enumerate(tasks):
+            mean = np.mean([summaries[agent, s]["metrics"]["final_success"][task] for s in seeds])
+            assert by_name[agent][3 + i].startswith(f"{mean:.2f}"), (agent, task)
+    assert by_name["legion"][-1].startswith(f"{(1.0 + 0.25) / 2:.2f} [")
     assert vs_mtsac.title == "Paired against mtsac" and [r[0] for r in vs_mtsac.rows] == ["legion"]
     diff = np.mean(
         [
@@ -202,7 +209,8 @@ def test_multitask_tables_give_each_task_and_pair_every_method_with_mtsac(tmp_pa
             for s in (0, 1)
         ]
     )
-    assert vs_mtsac.rows[0][1] == "2" and vs_mtsac.rows[0][2].startswith(f"{diff:.2f}")
+    assert diff < 0 and vs_mtsac.rows[0][1] == "2"
+    assert vs_mtsac.rows[0][2].startswith(f"{diff:.2f} [")
     # MT-SAC alone: no pair to show
     alone = collect(exp, "cpu", gathered(tmp_path, rows[:3], "alone"))
     assert [t.title for t in exp.tables(alone)] == ["All tasks at once"]

@@ -176,6 +176,11 @@ def improvement_probability(x: np.ndarray, y: np.ndarray) -> float:
     which computes it task by task through ``scipy.stats.mannwhitneyu``; this counts the
     pairs at once, about a hundred times faster inside a bootstrap of thousands of
     resamples, and the tests hold it equal to rliable's on matrices with ties."""
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    if x.ndim != 2 or y.ndim != 2 or x.shape[1] != y.shape[1]:
+        raise LegionError(
+            f"expected (runs, tasks) scores of the same tasks, got {x.shape}, {y.shape}"
+        )
     diff = x[:, None, :] - y[None, :, :]  # (runs_x, runs_y, tasks)
     wins = (diff > 0).sum(axis=(0, 1)) + 0.5 * (diff == 0).sum(axis=(0, 1))
     return float(np.mean(wins / (x.shape[0] * y.shape[0])))

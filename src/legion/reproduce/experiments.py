@@ -511,7 +511,7 @@ def _fewshot_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
                 "fewshot",
                 f"LEGION improvement {pair} (%)",
                 f"{paper:.2f}",
-                ours(est, len(legion), 1),
+                ours(est, int(est.n_seeds), 1),
                 verdict(paper, est, scale),
             )
         )
@@ -628,7 +628,7 @@ def _loop_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
             "loop-twice",
             "LEGION success kept into loop 2 (Δ)",
             "≈ 0 (Fig. 3f)",
-            ours(est, len(legion)),
+            ours(est, int(est.n_seeds)),
             verdict(0.0, est, scale),
         )
     ]

@@ -107,9 +107,11 @@ def sample_load(stretch: dict[str, Any], load: float | None) -> dict[str, Any]:
         return dict(stretch)
     n = int(stretch.get("load_samples", 0))
     mean = float(stretch.get("load_mean", 0.0))
+    peak = max(float(stretch.get("load_max", load)), load)
     return {
         **stretch,
         "load_samples": n + 1,
-        "load_mean": (mean * n + load) / (n + 1),
-        "load_max": round(max(float(stretch.get("load_max", load)), load), 3),
+        # the running mean can land an ulp above equal samples: it never exceeds the maximum
+        "load_mean": min((mean * n + load) / (n + 1), peak),
+        "load_max": peak,
     }
