@@ -338,6 +338,41 @@ def test_orders_are_named_from_the_stream():
     assert [(r.quantity, r.paper) for r in rows] == [("LEGION P(T), easy-to-hard", "0.82")]
 
 
+def test_orders_tables_pair_each_order_with_easy_to_hard_on_the_same_seeds():
+    base = committed("legion", 0)
+
+    def run(agent, tasks, seed, final, forget):
+        s = copy.deepcopy(base)
+        s["stream"] = {**s["stream"], "tasks": list(tasks), "name": "custom"}
+        s["metrics"]["final_average_success"] = final
+        s["metrics"]["final_success"] = {t: final for t in tasks}
+        s["metrics"]["loops"][-1].update(mean_forgetting=forget, mean_forward_transfer=0.1)
+        return Entry({"agent": agent, "seed": str(seed)}, s)
+
+    easy, reverse = list(CPU_TASKS), list(CPU_TASKS[::-1])
+    entries = [
+        *(run("legion", easy, s, 0.8 + 0.05 * s, 0.0) for s in range(3)),
+        *(run("legion", reverse, s, 0.6 + 0.05 * s, 0.1) for s in range(3)),
+        *(run("finetune", easy, s, 0.3, 0.7) for s in range(3)),
+    ]
+    final, per_task, pairs = get_experiment("orders").tables(entries)
+    rows = {r[0]: r for r in final.rows}
+    assert rows["legion, easy-to-hard"][5] == "0.82" and rows["legion, reverse"][5] == "0.57"
+    assert rows["finetune, easy-to-hard"][5] == "-"  # the paper's orders are LEGION's
+    assert rows["legion, reverse"][2].startswith("0.65 [") and rows["legion, reverse"][
+        3
+    ].startswith("0.10")
+    assert per_task.header == ["method, order", "seeds", *CPU_TASKS]  # in the stream's order
+    assert per_task.rows[1][2].startswith("0.65 [")
+    # reverse is 0.20 below easy-to-hard on every seed: paired, the interval is that point
+    assert pairs.rows == [["reverse", "3", "-0.20", "0.10", "-0.25", "outside"]]
+    heads = {r.quantity: r for r in get_experiment("orders").headline(entries, "cpu")}
+    paired_row = heads["LEGION P(T), reverse − easy-to-hard (paired)"]
+    assert (paired_row.paper, paired_row.ours) == ("-0.25", "-0.20, 3 seeds")
+    # without the easy-to-hard order there is nothing to pair against
+    assert len(get_experiment("orders").tables(entries[3:6])) == 2
+
+
 def test_fewshot_improvement_is_the_mean_over_tasks_in_percent():
     s = copy.deepcopy(committed("legion", 0))
     s["metrics"]["fewshot_improvement"] = {

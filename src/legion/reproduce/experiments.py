@@ -416,29 +416,82 @@ def _orders_groups(entries: list[Entry]) -> dict[str, list[Entry]]:
 
 
 def _orders_tables(entries: list[Entry]) -> list[Table]:
+    groups = _orders_groups(entries)
     rows = []
-    for name, es in _orders_groups(entries).items():
-        order = name.split(", ")[1]
+    for name, es in groups.items():
+        agent, order = name.split(", ")
         rows.append(
             [
                 name,
                 str(len(es)),
                 fmt_ci(aggregate_seeds([e.final for e in es])),
-                str(ORDER_PAPER[order]),
+                fmt_ci(aggregate_seeds([forgetting(e) for e in es])),
+                fmt_ci(aggregate_seeds([e.loop_metric("mean_forward_transfer") for e in es])),
+                f"{ORDER_PAPER[order]:.2f}" if agent == "legion" else "-",
             ]
         )
     note = (
-        "P(T) by task order; the paper column is the authors' own LEGION curves (their "
-        "repository's lifelong data), on their ten tasks."
+        "Mean over seeds with a 95 % percentile-bootstrap interval; P(T) is the final average "
+        "success (eq. (1)), forgetting and forward transfer eqs. (2)-(3). The paper column is "
+        "LEGION's final average success in the authors' own curves (their repository's "
+        "lifelong data), on their ten tasks."
     )
-    return [
-        Table(
-            "Final average success by order",
-            ["method, order", "seeds", "P(T)", "paper"],
-            rows,
-            note,
-        )
+    header = ["method, order", "seeds", "P(T)", "forgetting", "forward transfer", "paper"]
+    tables = [Table("Final average success by order", header, rows, note)]
+    tasks = list(entries[0].summary["metrics"]["final_success"]) if entries else []
+    tasks = sorted(tasks, key=lambda t: CPU_TASKS.index(t) if t in CPU_TASKS else len(CPU_TASKS))
+    per_task = [
+        [name, str(len(es))]
+        + [
+            fmt_ci(
+                aggregate_seeds(
+                    [e.summary["metrics"]["final_success"].get(t, math.nan) for e in es]
+                )
+            )
+            for t in tasks
+        ]
+        for name, es in groups.items()
     ]
+    tables.append(
+        Table(
+            "Each task's success at the end of the stream, by order",
+            ["method, order", "seeds", *tasks],
+            per_task,
+            "Held-out success of each task after the whole stream; 95 % bootstrap interval "
+            "over seeds.",
+        )
+    )
+    base = groups.get("legion, easy-to-hard")
+    rows = []
+    for name, es in groups.items():
+        agent, order = name.split(", ")
+        if agent != "legion" or order == "easy-to-hard" or base is None:
+            continue
+        d, seeds = paired(es, base, lambda e: e.final)
+        f, _ = paired(es, base, forgetting)
+        if d is None:
+            continue
+        inside = d.ci_low <= 0.0 <= d.ci_high
+        rows.append(
+            [
+                order,
+                str(len(seeds)),
+                fmt_ci(d),
+                fmt_ci(f),
+                f"{ORDER_PAPER[order] - ORDER_PAPER['easy-to-hard']:+.2f}",
+                "inside the noise" if inside else "outside",
+            ]
+        )
+    if rows:
+        note = (
+            "LEGION's per-seed P(T) and forgetting in each order minus its own in the "
+            "easy-to-hard order on the same seeds (the same evaluation layouts), with a "
+            "bootstrap over the pairs (legion.metrics.paired_difference); inside the noise: 0 "
+            "is in the interval. Paper: the same difference in the authors' curves."
+        )
+        header = ["order", "pairs", "Δ P(T)", "Δ forgetting", "paper Δ P(T)", "difference"]
+        tables.append(Table("LEGION's orders against easy-to-hard, paired", header, rows, note))
+    return tables
 
 
 def _orders_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
@@ -456,6 +509,25 @@ def _orders_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
                 f"{paper:.2f}",
                 ours(est, len(es)),
                 verdict(paper, est, scale),
+            )
+        )
+    groups = _orders_groups(entries)
+    base = groups.get("legion, easy-to-hard")
+    for order in ("reverse", "random"):
+        es = groups.get(f"legion, {order}")
+        if base is None or es is None:
+            continue
+        d, seeds = paired(es, base, lambda e: e.final)
+        if d is None:
+            continue
+        paper = ORDER_PAPER[order] - ORDER_PAPER["easy-to-hard"]
+        out.append(
+            HeadlineRow(
+                "orders",
+                f"LEGION P(T), {order} − easy-to-hard (paired)",
+                f"{paper:+.2f}",
+                ours(d, len(seeds)),
+                verdict(paper, d, scale),
             )
         )
     return out
