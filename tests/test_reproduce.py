@@ -382,10 +382,36 @@ def test_fewshot_improvement_is_the_mean_over_tasks_in_percent():
     e = Entry({"agent": "legion", "seed": "0"}, s)
     assert improvement(e, "1->2") == pytest.approx(15.0)
     assert improvement(e, "1->3") == pytest.approx(30.0)
-    (table,) = get_experiment("fewshot").tables([e])
+    table, _ = get_experiment("fewshot").tables([e])
     assert table.header == ["method", "seeds", "1->2", "1->3"]
     rows = get_experiment("fewshot").headline([e], "cpu")
     assert [r.paper for r in rows] == ["11.96", "21.36"]
+
+
+def test_fewshot_tables_give_each_task_and_pair_legion_with_the_other_methods_by_seed():
+    def run(agent, seed, reach, push):
+        s = copy.deepcopy(committed("legion", 0))
+        s["metrics"]["fewshot_improvement"] = {
+            "reach": {"1->2": reach, "1->3": None},
+            "push": {"1->2": push, "1->3": None},
+        }
+        return Entry({"agent": agent, "seed": str(seed)}, s)
+
+    entries = [run("legion", s, 0.2, 0.1) for s in range(3)]
+    entries += [run("finetune", s, 0.0, 0.1) for s in range(3)]
+    entries.append(run("finetune", 3, 0.5, 0.5))  # a seed LEGION lacks: not paired
+    _, per_task, pairs = get_experiment("fewshot").tables(entries)
+    assert per_task.header == [
+        "task",
+        "legion 1->2",
+        "legion 1->3",
+        "finetune 1->2",
+        "finetune 1->3",
+    ]
+    assert per_task.rows[0][:2] == ["reach", "20.0"] and per_task.rows[1][1] == "10.0"
+    assert per_task.rows[0][2] == "NA"  # no third exposure measured
+    # LEGION 15 % against fine-tuning's 5 % on every shared seed; 1->3 has no values
+    assert pairs.rows == [["finetune", "1->2", "3", "10.0", "outside"]]
 
 
 def test_loop_twice_reads_each_tasks_component_on_each_loop_from_the_gathered_record(tmp_path):

@@ -566,9 +566,71 @@ def _fewshot_tables(entries: list[Entry]) -> list[Table]:
         "run; mean over seeds with a 95 % bootstrap interval. Paper (LEGION): 11.96 % from the "
         "first to the second loop, 21.36 % from the first to the third."
     )
-    return [
+    tables = [
         Table("Few-shot improvement between exposures", ["method", "seeds", *pairs], rows, note)
     ]
+    groups = by(entries, lambda e: e.agent)
+    tasks: dict[str, None] = {}
+    for e in entries:
+        tasks.update(dict.fromkeys(e.summary["metrics"].get("fewshot_improvement", {})))
+    if tasks:
+        header = ["task", *(f"{name} {p}" for name in groups for p in pairs)]
+        per_task = [
+            [task]
+            + [
+                fmt_ci(aggregate_seeds([task_improvement(e, task, p) for e in es]), 1)
+                for es in groups.values()
+                for p in pairs
+            ]
+            for task in tasks
+        ]
+        note = (
+            "Extended Data Table 2's layout: eq. (4)'s improvement (%) of each task between its "
+            "exposures; mean over seeds with a 95 % bootstrap interval. Paper (LEGION, its own "
+            "five tasks, first to second loop): reach 19.63, push 6.66, faucet-open 16.77, "
+            "button-press 9.94, window-close 6.78."
+        )
+        tables.append(Table("Few-shot improvement per task", header, per_task, note))
+    if "legion" in groups:
+        paired_rows = []
+        for name, es in groups.items():
+            if name == "legion":
+                continue
+            for p in pairs:
+
+                def has(runs: list[Entry], p: str = p) -> list[Entry]:
+                    return [e for e in runs if math.isfinite(improvement(e, p))]
+
+                d, seeds = paired(has(groups["legion"]), has(es), lambda e, p=p: improvement(e, p))
+                if d is None:
+                    continue
+                inside = d.ci_low <= 0.0 <= d.ci_high
+                paired_rows.append(
+                    [
+                        name,
+                        p,
+                        str(len(seeds)),
+                        fmt_ci(d, 1),
+                        "inside the noise" if inside else "outside",
+                    ]
+                )
+        if paired_rows:
+            note = (
+                "LEGION's per-seed improvement (%, the mean over tasks) minus the method's on "
+                "the same seeds, with a bootstrap over the pairs "
+                "(legion.metrics.paired_difference); inside the noise: 0 is in the interval."
+            )
+            header = ["method", "exposures", "pairs", "Δ improvement, LEGION − it", "difference"]
+            tables.append(
+                Table("LEGION against the other methods, paired", header, paired_rows, note)
+            )
+    return tables
+
+
+def task_improvement(e: Entry, task: str, pair: str) -> float:
+    """Eq. (4)'s improvement (%) of one task between two exposures (NaN where not measured)."""
+    value = e.summary["metrics"].get("fewshot_improvement", {}).get(task, {}).get(pair)
+    return math.nan if value is None else float(value) * 100.0
 
 
 def _fewshot_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
