@@ -160,7 +160,9 @@ def test_a_subtask_already_done_counts_at_its_first_step_in_the_summary():
         "| table/drawer-close | 1.00 (2/2, 1 at step 1) |",
     ]
     rows = csv_rows([summary])
-    assert rows[0][-1] == "at_first_step" and [r[-1] for r in rows[1:]] == [0, 1, 1, ""]
+    assert rows[0][-2:] == ["at_first_step", "by_expert"]
+    assert [r[-2] for r in rows[1:]] == [0, 1, 1, ""]
+    assert [r[-1] for r in rows[1:]] == [0, 0, "", ""]  # no subtask was left to the experts
 
 
 def test_plug_check_and_latched_button():

@@ -131,6 +131,48 @@ def test_clean_the_table_over_random_orders_is_summarised_beside_the_experts(
     assert len(rows) == 2 * (len(ids) + 2)
 
 
+def test_the_experts_do_the_subtasks_the_agent_did_not_learn(table_run, tmp_path, capsys):
+    """--experts-for: the trained agent acts on its own subtasks (drawer-close, push), the
+    scripted experts on the others; the records and the summary say which did what."""
+    run, _ = table_run
+    own = {t.split("/")[1] for t in STREAM}
+    others = [s.task for s in CLEAN.steps if s.task not in own]
+    out = tmp_path / "mixed"
+    args = ["compose", "clean the table", "--policy", str(run), "--order", "random"]
+    args += ["--orders", "2", "--with-expert", "--max-steps", "20", "--no-timeline"]
+    main([*args, "--experts-for", ",".join(others), "--out", str(out), "--format", "json"])
+    capsys.readouterr()
+    agent, expert = json.loads((out / "summary.json").read_text())["policies"]
+    assert agent["policy"].endswith(f"+ experts on {', '.join(sorted(others))}")
+    ids = {s.task: s.id for s in CLEAN.steps}
+    assert sorted(agent["experts_for"]) == sorted(ids[t] for t in others)
+    assert (
+        expert["experts_for"] == [] and expert["own_subtask_success"] == expert["subtask_success"]
+    )
+    mine = [s for s in agent["steps"] if s["id"] not in agent["experts_for"]]
+    assert agent["own_subtask_success"] == pytest.approx(
+        sum(s["successes"] for s in mine) / sum(s["runs"] for s in mine)
+    )
+    for i in (1, 2):
+        mixed = json.loads((out / "orders" / f"{i:02d}" / "record.json").read_text())
+        alone = json.loads((out / "expert-orders" / f"{i:02d}" / "record.json").read_text())
+        assert [s["by_expert"] for s in mixed["subtasks"]] == [
+            s["task"].split("/")[1] not in own for s in mixed["subtasks"]
+        ]
+        assert not any(s["by_expert"] for s in alone["subtasks"])
+        first, solo = mixed["subtasks"][0], alone["subtasks"][0]
+        if first["by_expert"]:  # the same layout and start state: the expert's own outcome
+            assert (first["success"], first["steps"]) == (solo["success"], solo["steps"])
+        assert all(s["knowledge_component"] is None for s in mixed["subtasks"] if s["by_expert"])
+    table = (out / "summary.md").read_text()
+    assert "| subtasks by the policy (mean) |" in table
+    assert table.count(", expert |") == len(others)
+    with pytest.raises(LegionError, match="unknown subtask"):
+        from legion.compose.policies import load_policy
+
+        load_policy(str(run), mode="mean", experts_for=["psh"])
+
+
 def test_orders_option_errors(capsys):
     assert main(["compose", "clean the table", "--orders", "0"]) == 2
     assert "--orders must be at least 1, got 0" in capsys.readouterr().err

@@ -93,3 +93,65 @@ def test_trained_agents_are_measured_once_and_their_tables_rebuild_the_same(tmp_
     rows = json.loads(Path(a["headline"]).read_text())["rows"]
     assert rows[0]["experiment"] == "long-horizon"
     assert rows[0]["quantity"] == "legion+clone 'make the coffee' (given order)"
+
+
+def test_the_subtasks_a_stream_does_not_train_are_left_to_the_experts():
+    from legion.reproduce.commands import untrained_subtasks
+
+    assert untrained_subtasks(SCENE_STREAMS["table"], "table") == ()
+    assert untrained_subtasks("table/window-close,table/faucet-open", "table") == (
+        "push",
+        "drawer-open",
+        "drawer-close",
+        "button-press-topdown",
+        "peg-unplug-side",
+    )  # the plan's order
+    assert untrained_subtasks("coffee/coffee-button", "coffee") == ("coffee-push", "coffee-pull")
+
+
+def test_the_tables_rate_the_agents_own_subtasks_and_mark_the_experts_ones():
+    from legion.reproduce.experiments import Entry
+
+    def step(sid, successes, first=0):
+        return {
+            "id": sid,
+            "task": f"table/{sid}",
+            "runs": 10,
+            "successes": successes,
+            "at_first_step": first,
+        }
+
+    def compose(seed, own):
+        steps = [step("push", 10), step("faucet-open", own), step("drawer-close", 10, 10)]
+        return {
+            "command": "clean the table",
+            "order": "random",
+            "commands": 10,
+            "steps": steps,
+            "command_success_rate": own / 10,
+            "subtask_success": (20 + own) / 30,
+            "experts_for": ["push"],
+            "upper_bound": {
+                "command_success_rate": 1.0,
+                "subtask_success": 1.0,
+                "steps": [step("push", 10), step("faucet-open", 10), step("drawer-close", 10)],
+            },
+        }
+
+    summary = {"config": {"config": {"agent": "legion", "seed": 0}}, "metrics": {}}
+    entries = [
+        Entry({"variant": "legion+clone", "seed": str(s)}, summary, {"compose": compose(s, own)})
+        for s, own in ((0, 4), (1, 6))
+    ]
+    commands, per_step = get_experiment("long-horizon").tables(entries)
+    (row, _experts) = commands.rows
+    # the agent's own subtasks: faucet-open 0.4 and 0.6, drawer-close always 1.0 -> 0.75;
+    # not yet done leaves out drawer-close (done at its first step): faucet-open alone, 0.50
+    assert row[2:5] == ["legion+clone", "2", row[4]] and row[4].startswith("0.50 [")
+    assert row[5].startswith("0.75 [") and row[6].startswith("0.50 [")
+    assert "the scripted experts did push" in commands.note
+    assert [r[1:] for r in per_step.rows][0] == ["table/push", "expert", "1.00"]
+    (headline,) = get_experiment("long-horizon").headline(entries, "cpu")
+    assert headline.quantity == (
+        "legion+clone 'clean the table' (random order, the experts doing 1 untrained subtasks)"
+    )

@@ -65,6 +65,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="also run the scripted experts on the same seeds and orders (the upper bound) "
         "and put them beside the policy in the summary",
     )
+    p.add_argument(
+        "--experts-for",
+        default="",
+        metavar="TASKS",
+        help="comma-separated subtasks (e.g. push,drawer-open) that Meta-World's scripted "
+        "experts do instead of the policy: a command measured with an agent that learned "
+        "only some of its subtasks",
+    )
     p.add_argument("--list", action="store_true", help="list the plans")
     p.add_argument("--list-scenes", action="store_true", help="list scenes and their subtasks")
     p.add_argument(
@@ -186,7 +194,7 @@ def _execute(args: argparse.Namespace, plan, steps, planned: dict) -> int:
     from legion.compose.policies import load_policy
     from legion.compose.render import RenderUnavailable, VideoRecorder
 
-    policy = load_policy(args.policy, mode=args.mode)
+    policy = load_policy(args.policy, mode=args.mode, experts_for=_ids(args.experts_for))
     out = _out_dir(args, plan)
     recorder = None
     if args.video:
@@ -231,7 +239,8 @@ def _execute_orders(args: argparse.Namespace, plan, order: str | list[str]) -> i
     seeds = [args.seed + i for i in range(args.orders)]
     runs = [plan.ordered(order, seed=seed) for seed in seeds]
     out = _out_dir(args, plan)
-    policies = [("orders", load_policy(args.policy, mode=args.mode))]
+    experts_for = _ids(args.experts_for)
+    policies = [("orders", load_policy(args.policy, mode=args.mode, experts_for=experts_for))]
     if args.with_expert and args.policy != "expert":
         policies.append(("expert-orders", ExpertPolicy()))
     summaries = [
@@ -291,6 +300,7 @@ def _print_record(record, planned: dict) -> None:
         end = {None: "superseded", True: "end ok", False: "END FAILED"}[s.end_state]
         home = f"home in {s.return_steps}" if s.returned_home else "NOT HOME"
         k = "" if s.knowledge_component is None else f", component {s.knowledge_component}"
+        k += ", by the expert" if s.by_expert else ""
         note = f" ({s.note})" if s.note else ""
         print(f"{s.index + 1:>2}. {s.task:<{width}}{result}, {home}, {end}{k}{note}")
     done = sum(s.success for s in record.subtasks)

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from legion.compose.policies import Subtask, SubtaskPolicy
+from legion.compose.policies import Subtask, SubtaskPolicy, by_expert
 from legion.compose.scenes import Scene, get_scene
 from legion.compose.subtasks import SUBTASKS, scene_subtasks, shared_physics
 from legion.errors import LegionError
@@ -96,6 +96,7 @@ class SubtaskRecord:
     end_state: bool | None = None
     start_step: int = 0  #: the command's env step at which this subtask started
     note: str = ""
+    by_expert: bool = False  #: done by the scripted expert (``legion compose --experts-for``)
 
 
 @dataclass
@@ -348,6 +349,7 @@ class Executor:
                 instruction=instruction,
                 embedding=None if embeddings is None else embeddings[i],
             )
+            rec.by_expert = by_expert(self.policy, sub)
             try:
                 obs = self._observe(env.activate())
                 self.policy.begin(sub, obs[None])

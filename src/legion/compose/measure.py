@@ -13,7 +13,9 @@ record); a command succeeds when every subtask did and every end-state check pas
 (:attr:`~legion.compose.executor.CommandRecord.success`). A success at a subtask's first
 step means its state already met the success before the policy did anything (drawer-close
 after a failed drawer-open: the drawer is still closed); :attr:`StepTally.at_first_step`
-counts those, and the table shows them beside the successes.
+counts those, and the table shows them beside the successes. With ``--experts-for`` the
+scripted experts do the named subtasks (:class:`~legion.compose.policies.WithExperts`): the
+table marks them, and :attr:`OrdersSummary.own_subtask_success` is the mean over the rest.
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ from legion.compose.executor import MAX_SUBTASK_STEPS, CommandRecord, Executor, 
 
 #: The row names of the two whole-command rows of the table and the CSV.
 MEAN_ROW = "subtasks (mean)"
+#: The row of the subtasks the policy did itself, where the experts did some (--experts-for).
+OWN_ROW = "subtasks by the policy (mean)"
 COMMAND_ROW = "whole command"
 
 
@@ -42,6 +46,7 @@ class StepTally:
     successes: int = 0
     end_ok: int = 0  #: repetitions whose end-state check did not fail (superseded included)
     at_first_step: int = 0  #: successes at the subtask's first step (already done before it)
+    by_expert: int = 0  #: repetitions in which the scripted expert did it (``--experts-for``)
 
     @property
     def success_rate(self) -> float:
@@ -82,6 +87,18 @@ class OrdersSummary:
         runs = sum(s.runs for s in self.steps)
         return sum(s.successes for s in self.steps) / runs if runs else 0.0
 
+    @property
+    def experts_for(self) -> list[str]:
+        """The plan steps the scripted experts did in every repetition (``--experts-for``)."""
+        return [s.id for s in self.steps if s.runs and s.by_expert == s.runs]
+
+    @property
+    def own_subtask_success(self) -> float | None:
+        """The mean success over the subtasks the policy did itself (None: it did none)."""
+        own = [s for s in self.steps if s.id not in self.experts_for]
+        runs = sum(s.runs for s in own)
+        return sum(s.successes for s in own) / runs if runs else None
+
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
         for tally, raw in zip(self.steps, out["steps"]):
@@ -90,6 +107,8 @@ class OrdersSummary:
         out["commands"] = self.commands
         out["command_success_rate"] = self.command_success_rate
         out["subtask_success"] = self.subtask_success
+        out["experts_for"] = self.experts_for
+        out["own_subtask_success"] = self.own_subtask_success
         return out
 
 
@@ -127,6 +146,7 @@ def summarise(
             tally.successes += int(sub.success)
             tally.at_first_step += int(sub.success and sub.success_step == 1)
             tally.end_ok += int(sub.end_state is not False)
+            tally.by_expert += int(sub.by_expert)
         summary.command_successes += int(record.success)
         summary.end_states_ok += int(record.end_state_ok)
         summary.env_steps += record.env_steps
@@ -159,10 +179,18 @@ def markdown_table(summaries: Sequence[OrdersSummary]) -> str:
     ]
     for i, step in enumerate(head.steps):
         tallies = [s.steps[i] for s in summaries]
-        cells = [_fraction(t.successes, t.runs, t.at_first_step) for t in tallies]
+        cells = [
+            _fraction(t.successes, t.runs, t.at_first_step)
+            + (", expert" if t.runs and t.by_expert == t.runs else "")
+            for t in tallies
+        ]
         lines.append(f"| {step.task} | " + " | ".join(cells) + " |")
     lines.append(f"| {MEAN_ROW} | " + " | ".join(f"{s.subtask_success:.2f}" for s in summaries))
     lines[-1] += " |"
+    if any(s.experts_for for s in summaries):
+        own = [s.own_subtask_success for s in summaries]
+        cells = ["NA" if v is None else f"{v:.2f}" for v in own]
+        lines.append(f"| {OWN_ROW} | " + " | ".join(cells) + " |")
     cells = [_fraction(s.command_successes, s.commands) for s in summaries]
     lines.append(f"| {COMMAND_ROW} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
@@ -172,18 +200,19 @@ def csv_rows(summaries: Sequence[OrdersSummary]) -> list[list[Any]]:
     """``summary.csv``: one row per policy and plan step, then its two whole-command rows."""
     rows: list[list[Any]] = [
         ["policy", "row", "task", "runs", "successes", "rate", "end_ok", "at_first_step"]
+        + ["by_expert"]
     ]
     for s in summaries:
         for t in s.steps:
             rows.append([s.policy, t.id, t.task, t.runs, t.successes, f"{t.success_rate:.4f}"])
-            rows[-1] += [t.end_ok, t.at_first_step]
+            rows[-1] += [t.end_ok, t.at_first_step, t.by_expert]
         runs = sum(t.runs for t in s.steps)
         hits = sum(t.successes for t in s.steps)
         first = sum(t.at_first_step for t in s.steps)
-        rows.append([s.policy, MEAN_ROW, "", runs, hits, f"{s.subtask_success:.4f}", "", first])
+        rows.append([s.policy, MEAN_ROW, "", runs, hits, f"{s.subtask_success:.4f}", "", first, ""])
         rows.append(
             [s.policy, COMMAND_ROW, "", s.commands, s.command_successes]
-            + [f"{s.command_success_rate:.4f}", s.end_states_ok, ""]
+            + [f"{s.command_success_rate:.4f}", s.end_states_ok, "", ""]
         )
     return rows
 

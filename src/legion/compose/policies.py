@@ -17,8 +17,10 @@ A policy for long-horizon commands implements :class:`SubtaskPolicy`:
   the subtask, or ``None`` when it has none (recorded per subtask).
 
 :class:`ExpertPolicy` drives Meta-World's scripted experts (the scene's upper bound and
-its validation). A trained agent's run folder is loaded frozen by
-:func:`legion.deploy.agents.load_frozen_agent` and wrapped by :class:`AgentPolicy`. Any
+its validation); :class:`WithExperts` lets them do the subtasks a trained agent has not
+learned (``legion compose --experts-for push,drawer-open``). A trained agent's run folder
+is loaded frozen by :func:`legion.deploy.agents.load_frozen_agent` and wrapped by
+:class:`AgentPolicy`. Any
 other policy plugs in as ``--policy package.module:factory``, where ``factory(mode=...)``
 returns a :class:`SubtaskPolicy`.
 """
@@ -26,6 +28,7 @@ returns a :class:`SubtaskPolicy`.
 from __future__ import annotations
 
 import importlib
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -110,8 +113,81 @@ class ExpertPolicy(BasePolicy):
         return np.stack([expert.get_action(o) for o in obs]).astype(np.float32)
 
 
-def load_policy(spec: str, mode: str = "sample") -> SubtaskPolicy:
-    """``"expert"``, a run folder of a trained agent, or ``package.module:factory``."""
+class WithExperts(BasePolicy):
+    """A policy on its subtasks and Meta-World's scripted experts on the others.
+
+    A command whose subtasks a trained agent has not all learned (a stream of some of the
+    scene's subtasks, or a budget that learns only some) can still be measured as a command:
+    the experts do the subtasks named in ``expert_tasks`` (Meta-World task names, e.g.
+    ``push``), so whole-command success measures whether the agent's own subtasks succeed
+    where the command puts them, after the others changed the scene. The executor records
+    which subtasks the experts did (:attr:`legion.compose.executor.SubtaskRecord.by_expert`).
+    It reads the 39-d observation and hands the wrapped policy its own layout of it.
+    """
+
+    obs_layout = "full39"
+
+    def __init__(self, policy: SubtaskPolicy, expert_tasks: Iterable[str]) -> None:
+        from legion.tasks.env import check_obs_layout
+
+        self.policy = policy
+        self.expert_tasks = frozenset(t.split("/", 1)[-1] for t in expert_tasks)
+        self.expert = ExpertPolicy()
+        self.uses_language = bool(getattr(policy, "uses_language", False))
+        self._layout = check_obs_layout(policy.obs_layout)
+        inner = getattr(policy, "name", type(policy).__name__)
+        self.name = f"{inner} + experts on {', '.join(sorted(self.expert_tasks))}"
+
+    def by_expert(self, subtask: Subtask) -> bool:
+        """Whether the scripted expert does ``subtask``."""
+        return subtask.task in self.expert_tasks
+
+    def _own(self, obs: np.ndarray) -> np.ndarray:
+        from legion.tasks.env import select_obs
+
+        return select_obs(np.asarray(obs), self._layout)
+
+    def begin(self, subtask: Subtask, obs: np.ndarray) -> None:
+        if not self.by_expert(subtask):
+            self.policy.begin(subtask, self._own(obs))
+
+    def act(self, obs: np.ndarray, subtask: Subtask) -> np.ndarray:
+        if self.by_expert(subtask):
+            return self.expert.act(obs, subtask)
+        return self.policy.act(self._own(obs), subtask)
+
+    def knowledge_component(self, subtask: Subtask) -> int | None:
+        if self.by_expert(subtask):
+            return None
+        return self.policy.knowledge_component(subtask)
+
+
+def by_expert(policy: Any, subtask: Subtask) -> bool:
+    """Whether ``policy`` hands ``subtask`` to the scripted experts (:class:`WithExperts`)."""
+    check = getattr(policy, "by_expert", None)
+    return bool(check(subtask)) if check is not None else False
+
+
+def load_policy(spec: str, mode: str = "sample", experts_for: Iterable[str] = ()) -> SubtaskPolicy:
+    """``"expert"``, a run folder of a trained agent, or ``package.module:factory``; with
+    ``experts_for`` (task names), the scripted experts do those subtasks
+    (:class:`WithExperts`)."""
+    experts_for = tuple(experts_for)
+    policy = _load_policy(spec, mode)
+    if experts_for and spec != "expert":
+        from legion.compose.subtasks import SUBTASKS
+
+        unknown = sorted({t.split("/", 1)[-1] for t in experts_for} - set(SUBTASKS))
+        if unknown:
+            raise LegionError(
+                f"--experts-for: unknown subtask(s) {', '.join(unknown)}; "
+                f"known: {', '.join(sorted(SUBTASKS))}"
+            )
+        return WithExperts(policy, experts_for)
+    return policy
+
+
+def _load_policy(spec: str, mode: str) -> SubtaskPolicy:
     if mode not in POLICY_MODES:
         raise LegionError(f"unknown policy mode {mode!r}; valid: {', '.join(POLICY_MODES)}")
     if spec == "expert":

@@ -5,6 +5,10 @@ The ``long-horizon`` recipe trains on the subtasks of a scene (``table/...`` or
 COMMAND --policy RUN --order ORDER --orders N`` would (:func:`legion.compose.measure.
 measure_orders`): "clean the table" in random orders, "make the coffee" in its strict order.
 Meta-World's scripted experts run the same seeds and orders once per scene, the upper bound.
+A stream that trains only some of the command's subtasks (a budget that learns only those)
+leaves the others to the scripted experts in the agent's commands
+(:func:`untrained_subtasks`, ``legion compose --experts-for``), so the command still
+measures the agent's own subtasks where the command puts them.
 
 A measurement is one JSON file beside the trial's summary in the sweep's results
 (``TRIAL.compose.json``; the experts: ``expert-SCENE.compose.json``), the tallies of
@@ -54,10 +58,16 @@ def z_mode(config: dict[str, Any]) -> str:
 
 
 def measure_command(
-    policy_spec: str, scene: str, out: Path, orders: int | None = None, mode: str = "mean"
+    policy_spec: str,
+    scene: str,
+    out: Path,
+    orders: int | None = None,
+    mode: str = "mean",
+    experts_for: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     """The scene's command run ``orders`` times by ``policy_spec`` (a run folder, or
-    ``expert``); records under ``out``; returns the summary as JSON data."""
+    ``expert``), the scripted experts doing the subtasks ``experts_for``; records under
+    ``out``; returns the summary as JSON data."""
     from legion.compose.measure import measure_orders
     from legion.compose.plans import load_plans
     from legion.compose.policies import load_policy
@@ -66,9 +76,8 @@ def measure_command(
     plan = load_plans(None).match(command).plan
     seeds = list(range(ORDERS if orders is None else orders))
     runs = [plan.ordered(order, seed=s) for s in seeds]
-    summary = measure_orders(
-        plan, load_policy(policy_spec, mode=mode), seeds, runs, out, command=command
-    )
+    policy = load_policy(policy_spec, mode=mode, experts_for=experts_for)
+    summary = measure_orders(plan, policy, seeds, runs, out, command=command)
     return {"policy_spec": policy_spec, "mode": mode, "order": order, **summary.to_dict()}
 
 
@@ -89,11 +98,26 @@ def measure_trials(
         scene = scene_of(config["stream"])
         if scene not in experts:
             experts[scene] = _expert(scene, results, log, written)
-        log(f"measuring {name}: {COMMANDS[scene][0]!r} x {ORDERS}")
-        data = measure_command(str(run), scene, run / SUFFIX, mode=z_mode(config))
+        untrained = untrained_subtasks(config["stream"], scene)
+        by = f", the experts doing {', '.join(untrained)}" if untrained else ""
+        log(f"measuring {name}: {COMMANDS[scene][0]!r} x {ORDERS}{by}")
+        data = measure_command(
+            str(run), scene, run / SUFFIX, mode=z_mode(config), experts_for=untrained
+        )
         atomic_write_json(target, {**data, "upper_bound": experts[scene]})
         written.append(target)
     return written
+
+
+def untrained_subtasks(stream: str | list[str], scene: str) -> tuple[str, ...]:
+    """The subtasks of the scene's command that ``stream`` does not train (the scripted
+    experts do them when the trained agent runs the command), in the plan's order."""
+    from legion.compose.plans import load_plans
+
+    tasks = stream.split(",") if isinstance(stream, str) else list(stream)
+    trained = {t.split("/", 1)[1] for t in tasks}
+    plan = load_plans(None).match(COMMANDS[scene][0]).plan
+    return tuple(s.task for s in plan.steps if s.task not in trained)
 
 
 def _expert(scene: str, results: Path, log: Callable[[str], None], written: list[Path]):

@@ -1076,6 +1076,22 @@ def fresh_rate(steps: list[dict[str, Any]]) -> float:
     return hits / runs if runs else math.nan
 
 
+def own_steps(data: dict[str, Any]) -> list[dict[str, Any]]:
+    """A command summary's plan steps that the agent did itself (not the scripted experts:
+    ``experts_for``, the subtasks its stream did not train)."""
+    experts = set(data.get("experts_for") or ())
+    return [s for s in data["steps"] if s["id"] not in experts]
+
+
+def own_rate(data: dict[str, Any]) -> float:
+    """The agent's success over its own subtasks (all of them without ``experts_for``)."""
+    if not data.get("experts_for"):
+        return float(data["subtask_success"])
+    steps = own_steps(data)
+    runs = sum(s["runs"] for s in steps)
+    return sum(s["successes"] for s in steps) / runs if runs else math.nan
+
+
 def _commands(entries: list[Entry]) -> dict[str, list[Entry]]:
     measured = [e for e in entries if "compose" in e.extras]
     return by(measured, lambda e: e.extras["compose"]["command"])
@@ -1094,8 +1110,8 @@ def _long_horizon_tables(entries: list[Entry]) -> list[Table]:
                     agent,
                     str(len(group)),
                     fmt_ci(aggregate_seeds([d["command_success_rate"] for d in data])),
-                    fmt_ci(aggregate_seeds([d["subtask_success"] for d in data])),
-                    fmt_ci(aggregate_seeds([fresh_rate(d["steps"]) for d in data])),
+                    fmt_ci(aggregate_seeds([own_rate(d) for d in data])),
+                    fmt_ci(aggregate_seeds([fresh_rate(own_steps(d)) for d in data])),
                 ]
             )
         expert = es[0].extras["compose"].get("upper_bound")
@@ -1115,6 +1131,9 @@ def _long_horizon_tables(entries: list[Entry]) -> list[Table]:
         for i, step in enumerate(es[0].extras["compose"]["steps"]):
             cells = [command, step["task"]]
             for group in agents.values():
+                if all(step["id"] in (e.extras["compose"].get("experts_for") or ()) for e in group):
+                    cells.append("expert")
+                    continue
                 rates = [fresh_rate([e.extras["compose"]["steps"][i]]) for e in group]
                 cells.append(fmt_ci(aggregate_seeds(rates)))
             cells.append(f"{fresh_rate([expert['steps'][i]]):.2f}" if expert else "NA")
@@ -1129,10 +1148,21 @@ def _long_horizon_tables(entries: list[Entry]) -> list[Table]:
         "held at their first step, before the agent acted. The scripted experts ran the same "
         "seeds and orders once."
     )
+    experts = sorted({t for es in _commands(entries).values() for e in es for t in _experts_for(e)})
+    if experts:
+        note += (
+            f" In the agents' commands the scripted experts did {', '.join(experts)}, the "
+            "subtasks their stream did not train: 'subtasks' and 'not yet done' are over the "
+            "agents' own subtasks, and the whole command needs those to succeed where the "
+            "command puts them."
+        )
     header = ["command", "order", "agent", "seeds", "whole command", "subtasks", "not yet done"]
     out = [Table("Long-horizon commands with the trained agents", header, rows, note)]
     agents = list(by([e for es in _commands(entries).values() for e in es], method_of))
-    step_note = "Success per subtask, leaving out those already done at their first step."
+    step_note = (
+        "Success per subtask, leaving out those already done at their first step; expert: "
+        "done by the scripted expert in that agent's commands."
+    )
     out.append(
         Table(
             "Per subtask",
@@ -1144,6 +1174,10 @@ def _long_horizon_tables(entries: list[Entry]) -> list[Table]:
     return out
 
 
+def _experts_for(e: Entry) -> list[str]:
+    return list(e.extras["compose"].get("experts_for") or ())
+
+
 def _long_horizon_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
     rows = []
     for command, es in _commands(entries).items():
@@ -1152,10 +1186,12 @@ def _long_horizon_headline(entries: list[Entry], scale: str) -> list[HeadlineRow
                 continue
             est = aggregate_seeds([e.extras["compose"]["command_success_rate"] for e in legion])
             name = "LEGION" if method == "legion" else method
+            experts = _experts_for(legion[0])
+            helped = f", the experts doing {len(experts)} untrained subtasks" if experts else ""
             rows.append(
                 HeadlineRow(
                     "long-horizon",
-                    f"{name} {command!r} ({legion[0].extras['compose']['order']} order)",
+                    f"{name} {command!r} ({legion[0].extras['compose']['order']} order{helped})",
                     "shown on a robot (videos); no rate",
                     ours(est, len(legion)),
                     "not comparable (the paper gives demonstrations, not a success rate)",
