@@ -266,3 +266,60 @@ def test_video_of_a_short_command(tmp_path):
 def test_subtask_dataclass_is_what_policies_see():
     s = Subtask(index=0, name="table/push", task="push", env_id="push-v3", instruction="x")
     assert s.embedding is None
+
+
+def test_with_experts_hands_the_policy_only_its_own_subtasks_in_its_own_layout():
+    """WithExperts: the wrapped policy is begun and asked only on its subtasks, with its
+    12-d observation, whatever the experts did in between; after an abort the subtasks not
+    run still say who would have done them."""
+    from legion.compose.policies import WithExperts
+
+    class Logger(BasePolicy):
+        obs_layout = "paper12"
+        uses_language = False
+
+        def __init__(self) -> None:
+            self.calls: list[tuple[str, str, tuple[int, ...]]] = []
+
+        def begin(self, subtask, obs):
+            self.calls.append(("begin", subtask.task, obs.shape))
+
+        def act(self, obs, subtask):
+            self.calls.append(("act", subtask.task, obs.shape))
+            if subtask.task == "window-close":
+                raise LegionError("the policy gave up")
+            return np.zeros((obs.shape[0], 4), np.float32)
+
+        def knowledge_component(self, subtask):
+            return 7
+
+    tasks = ["push", "drawer-close", "faucet-open", "window-close", "button-press-topdown"]
+    inner = Logger()
+    policy = WithExperts(inner, ["table/push", "faucet-open", "button-press-topdown"])
+    assert policy.obs_layout == "full39" and not policy.uses_language
+    record = Executor("table", tasks, policy, max_steps=3).run([(t, t) for t in tasks])
+    assert {(kind, task) for kind, task, _ in inner.calls} == {
+        ("begin", "drawer-close"),
+        ("act", "drawer-close"),
+        ("begin", "window-close"),
+        ("act", "window-close"),
+    }
+    assert {shape for *_, shape in inner.calls} == {(1, 12)}
+    assert [s.by_expert for s in record.subtasks] == [True, False, True, False, True]
+    assert [s.knowledge_component for s in record.subtasks[:3]] == [None, 7, None]
+    assert record.subtasks[3].note == "the policy gave up"
+    assert record.subtasks[4].note.startswith("not run") and record.subtasks[4].by_expert
+    # the experts' first subtask is the experts' own: the same steps as the experts alone
+    alone = Executor("table", tasks, ExpertPolicy(), max_steps=3).run([(t, t) for t in tasks])
+    assert record.subtasks[0].steps == alone.subtasks[0].steps
+
+
+def test_experts_for_names_subtasks_of_the_plan_and_a_trained_policy(capsys):
+    from legion.cli import main
+
+    base = ["compose", "clean the table", "--plan-only"]
+    assert main([*base[:2], "--experts-for", "push"]) == 2
+    assert "with --policy expert they already do every subtask" in capsys.readouterr().err
+    assert main([*base[:2], "--policy", "x:y", "--experts-for", "coffee-push"]) == 2
+    err = capsys.readouterr().err
+    assert "coffee-push not a subtask of plan clean-the-table" in err and "drawer-open" in err

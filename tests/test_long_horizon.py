@@ -2,6 +2,7 @@
 training (``legion.reproduce.commands``), the scripted experts beside them, and the tables
 built from those files — the same tables when rebuilt from the same files."""
 
+import copy
 import json
 import shutil
 from pathlib import Path
@@ -144,13 +145,21 @@ def test_the_tables_rate_the_agents_own_subtasks_and_mark_the_experts_ones():
         for s, own in ((0, 4), (1, 6))
     ]
     commands, per_step = get_experiment("long-horizon").tables(entries)
-    (row, _experts) = commands.rows
+    (row, experts) = commands.rows
+    assert row[2:4] == ["legion+clone", "2"] and row[4].startswith("0.50 [")  # whole command
     # the agent's own subtasks: faucet-open 0.4 and 0.6, drawer-close always 1.0 -> 0.75;
     # not yet done leaves out drawer-close (done at its first step): faucet-open alone, 0.50
-    assert row[2:5] == ["legion+clone", "2", row[4]] and row[4].startswith("0.50 [")
     assert row[5].startswith("0.75 [") and row[6].startswith("0.50 [")
+    assert experts[4:] == ["1.00", "1.00", "1.00"]  # over the same two subtasks
     assert "the scripted experts did push" in commands.note
     assert [r[1:] for r in per_step.rows][0] == ["table/push", "expert", "1.00"]
+    assert "expert: done by the scripted expert" in per_step.note
+    # a seed whose agent did push itself counts for push; the other seed does not
+    mixed = copy.deepcopy(entries)
+    mixed[1].extras["compose"]["experts_for"] = []
+    mixed[1].extras["compose"]["steps"][0]["successes"] = 3
+    _, per_step = get_experiment("long-horizon").tables(mixed)
+    assert per_step.rows[0][2] == "0.30"
     (headline,) = get_experiment("long-horizon").headline(entries, "cpu")
     assert headline.quantity == (
         "legion+clone 'clean the table' (random order, the experts doing 1 untrained subtasks)"

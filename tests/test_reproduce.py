@@ -369,6 +369,14 @@ def test_orders_tables_pair_each_order_with_easy_to_hard_on_the_same_seeds():
     heads = {r.quantity: r for r in get_experiment("orders").headline(entries, "cpu")}
     paired_row = heads["LEGION P(T), reverse − easy-to-hard (paired)"]
     assert (paired_row.paper, paired_row.ours) == ("-0.25", "-0.20, 3 seeds")
+    paper = {r.quantity: r for r in get_experiment("orders").headline(entries, "paper")}
+    assert paper["LEGION P(T), reverse − easy-to-hard (paired)"].verdict == "not reproduced"
+    # a run without its forgetting: P(T) still pairs, forgetting over the seeds that have it
+    gap = copy.deepcopy(entries[3].summary)
+    gap["metrics"]["loops"][-1]["mean_forgetting"] = None
+    holed = [*entries[:3], Entry(entries[3].settings, gap), *entries[4:]]
+    _, _, pairs = get_experiment("orders").tables(holed)
+    assert pairs.rows == [["reverse", "3", "-0.20", "0.10", "-0.25", "outside"]]
     # without the easy-to-hard order there is nothing to pair against
     assert len(get_experiment("orders").tables(entries[3:6])) == 2
 

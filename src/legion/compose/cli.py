@@ -141,6 +141,7 @@ def cmd_compose(args: argparse.Namespace) -> int:
         return 0
     if args.orders < 1:
         raise LegionError(f"--orders must be at least 1, got {args.orders}")
+    _check_experts_for(args, plan)
     if args.orders > 1 or args.with_expert:
         return _execute_orders(args, plan, order)
     return _execute(args, plan, steps, planned)
@@ -148,6 +149,27 @@ def cmd_compose(args: argparse.Namespace) -> int:
 
 def _ids(text: str) -> list[str]:
     return [s.strip() for s in text.split(",") if s.strip()]
+
+
+def _check_experts_for(args: argparse.Namespace, plan) -> None:
+    """``--experts-for`` names subtasks of this plan, for a policy other than the experts."""
+    from legion.errors import LegionError
+
+    names = _ids(args.experts_for)
+    if not names:
+        return
+    if args.policy == "expert":
+        raise LegionError(
+            "--experts-for hands subtasks from a trained policy to the experts; "
+            "with --policy expert they already do every subtask"
+        )
+    tasks = [s.task for s in plan.steps]
+    unknown = [n for n in names if n.split("/", 1)[-1] not in tasks]
+    if unknown:
+        raise LegionError(
+            f"--experts-for: {', '.join(unknown)} not a subtask of plan {plan.name}; "
+            f"its subtasks: {', '.join(tasks)}"
+        )
 
 
 def _print_plan(planned: dict) -> None:

@@ -337,10 +337,6 @@ class Executor:
                 start_step=env_steps,
             )
             record.subtasks.append(rec)
-            if aborted:
-                rec.note = "not run: the simulation became unstable"
-                continue
-            env = session.envs[task]
             sub = Subtask(
                 index=i,
                 name=rec.task,
@@ -350,6 +346,10 @@ class Executor:
                 embedding=None if embeddings is None else embeddings[i],
             )
             rec.by_expert = by_expert(self.policy, sub)
+            if aborted:
+                rec.note = "not run: the simulation became unstable"
+                continue
+            env = session.envs[task]
             try:
                 obs = self._observe(env.activate())
                 self.policy.begin(sub, obs[None])

@@ -197,7 +197,8 @@ def markdown_table(summaries: Sequence[OrdersSummary]) -> str:
 
 
 def csv_rows(summaries: Sequence[OrdersSummary]) -> list[list[Any]]:
-    """``summary.csv``: one row per policy and plan step, then its two whole-command rows."""
+    """``summary.csv``: one row per policy and plan step, then its whole-command rows (the
+    mean over the policy's own subtasks too where the experts did some)."""
     rows: list[list[Any]] = [
         ["policy", "row", "task", "runs", "successes", "rate", "end_ok", "at_first_step"]
         + ["by_expert"]
@@ -210,6 +211,13 @@ def csv_rows(summaries: Sequence[OrdersSummary]) -> list[list[Any]]:
         hits = sum(t.successes for t in s.steps)
         first = sum(t.at_first_step for t in s.steps)
         rows.append([s.policy, MEAN_ROW, "", runs, hits, f"{s.subtask_success:.4f}", "", first, ""])
+        if s.experts_for:
+            own = [t for t in s.steps if t.id not in s.experts_for]
+            rate = s.own_subtask_success
+            rows.append(
+                [s.policy, OWN_ROW, "", sum(t.runs for t in own), sum(t.successes for t in own)]
+                + ["" if rate is None else f"{rate:.4f}", "", sum(t.at_first_step for t in own), ""]
+            )
         rows.append(
             [s.policy, COMMAND_ROW, "", s.commands, s.command_successes]
             + [f"{s.command_success_rate:.4f}", s.end_states_ok, "", ""]

@@ -5,15 +5,16 @@ The ``long-horizon`` recipe trains on the subtasks of a scene (``table/...`` or
 COMMAND --policy RUN --order ORDER --orders N`` would (:func:`legion.compose.measure.
 measure_orders`): "clean the table" in random orders, "make the coffee" in its strict order.
 Meta-World's scripted experts run the same seeds and orders once per scene, the upper bound.
-A stream that trains only some of the command's subtasks (a budget that learns only those)
-leaves the others to the scripted experts in the agent's commands
+A stream that trains only some of the command's subtasks (those its budget can learn) leaves
+the others, the ones it does not train, to the scripted experts in the agent's commands
 (:func:`untrained_subtasks`, ``legion compose --experts-for``), so the command still
 measures the agent's own subtasks where the command puts them.
 
 A measurement is one JSON file beside the trial's summary in the sweep's results
 (``TRIAL.compose.json``; the experts: ``expert-SCENE.compose.json``), the tallies of
 :class:`~legion.compose.measure.OrdersSummary`. A trial that already has its file is not
-measured again, so an interrupted recipe picks up where it stopped.
+measured again (unless its experts did other subtasks than its stream now leaves them), so an
+interrupted recipe picks up where it stopped.
 """
 
 from __future__ import annotations
@@ -78,7 +79,8 @@ def measure_command(
     runs = [plan.ordered(order, seed=s) for s in seeds]
     policy = load_policy(policy_spec, mode=mode, experts_for=experts_for)
     summary = measure_orders(plan, policy, seeds, runs, out, command=command)
-    return {"policy_spec": policy_spec, "mode": mode, "order": order, **summary.to_dict()}
+    head = {"policy_spec": policy_spec, "mode": mode, "order": order}
+    return {**head, "expert_tasks": list(experts_for), **summary.to_dict()}
 
 
 def measure_trials(
@@ -92,13 +94,16 @@ def measure_trials(
     experts: dict[str, dict[str, Any]] = {}
     for name, run in trials:
         target = results / f"{name}.{SUFFIX}.json"
-        if target.is_file():
-            continue
         config = json.loads((run / "config.json").read_text())["config"]
         scene = scene_of(config["stream"])
+        untrained = untrained_subtasks(config["stream"], scene)
+        if target.is_file():
+            done = json.loads(target.read_text()).get("expert_tasks", [])
+            if done == list(untrained):
+                continue
+            log(f"{name}: measured with the experts on {done or 'no subtask'}; measuring again")
         if scene not in experts:
             experts[scene] = _expert(scene, results, log, written)
-        untrained = untrained_subtasks(config["stream"], scene)
         by = f", the experts doing {', '.join(untrained)}" if untrained else ""
         log(f"measuring {name}: {COMMANDS[scene][0]!r} x {ORDERS}{by}")
         data = measure_command(

@@ -286,7 +286,8 @@ def verdict(paper_value: float, estimate, scale: str) -> str:
     scale; at the CPU scale the measurement is of another stream and budget."""
     if scale != "paper":
         return f"not comparable ({CPU_PRESET} stream at the cpu scale)"
-    if not math.isfinite(float(estimate.mean)):
+    point = estimate.mean if hasattr(estimate, "mean") else estimate.value  # a paired one
+    if not math.isfinite(float(point)):
         return "not measured"
     inside = float(estimate.ci_low) <= paper_value <= float(estimate.ci_high)
     return "reproduced" if inside else "not reproduced"
@@ -438,8 +439,8 @@ def _orders_tables(entries: list[Entry]) -> list[Table]:
     )
     header = ["method, order", "seeds", "P(T)", "forgetting", "forward transfer", "paper"]
     tables = [Table("Final average success by order", header, rows, note)]
-    tasks = list(entries[0].summary["metrics"]["final_success"]) if entries else []
-    tasks = sorted(tasks, key=lambda t: CPU_TASKS.index(t) if t in CPU_TASKS else len(CPU_TASKS))
+    first = next((es[0] for name, es in groups.items() if name.endswith("easy-to-hard")), None)
+    tasks = list((first or entries[0]).summary["stream"]["tasks"]) if entries else []
     per_task = [
         [name, str(len(es))]
         + [
@@ -468,16 +469,20 @@ def _orders_tables(entries: list[Entry]) -> list[Table]:
         if agent != "legion" or order == "easy-to-hard" or base is None:
             continue
         d, seeds = paired(es, base, lambda e: e.final)
-        f, _ = paired(es, base, forgetting)
         if d is None:
             continue
+        f, _ = paired(
+            [e for e in es if math.isfinite(forgetting(e))],
+            [e for e in base if math.isfinite(forgetting(e))],
+            forgetting,
+        )
         inside = d.ci_low <= 0.0 <= d.ci_high
         rows.append(
             [
                 order,
                 str(len(seeds)),
                 fmt_ci(d),
-                fmt_ci(f),
+                "NA" if f is None else fmt_ci(f),
                 f"{ORDER_PAPER[order] - ORDER_PAPER['easy-to-hard']:+.2f}",
                 "inside the noise" if inside else "outside",
             ]
@@ -1116,6 +1121,8 @@ def _long_horizon_tables(entries: list[Entry]) -> list[Table]:
             )
         expert = es[0].extras["compose"].get("upper_bound")
         if expert:
+            helped = {t for e in es for t in _experts_for(e)}
+            theirs = {**expert, "experts_for": sorted(helped)}  # over the agents' subtasks
             rows.append(
                 [
                     command,
@@ -1123,18 +1130,19 @@ def _long_horizon_tables(entries: list[Entry]) -> list[Table]:
                     "scripted experts (upper bound)",
                     "-",
                     f"{expert['command_success_rate']:.2f}",
-                    f"{expert['subtask_success']:.2f}",
-                    f"{fresh_rate(expert['steps']):.2f}",
+                    f"{own_rate(theirs):.2f}",
+                    f"{fresh_rate(own_steps(theirs)):.2f}",
                 ]
             )
         agents = by(es, method_of)
         for i, step in enumerate(es[0].extras["compose"]["steps"]):
             cells = [command, step["task"]]
             for group in agents.values():
-                if all(step["id"] in (e.extras["compose"].get("experts_for") or ()) for e in group):
+                mine = [e for e in group if step["id"] not in _experts_for(e)]
+                if not mine:
                     cells.append("expert")
                     continue
-                rates = [fresh_rate([e.extras["compose"]["steps"][i]]) for e in group]
+                rates = [fresh_rate([e.extras["compose"]["steps"][i]]) for e in mine]
                 cells.append(fmt_ci(aggregate_seeds(rates)))
             cells.append(f"{fresh_rate([expert['steps'][i]]):.2f}" if expert else "NA")
             per_step.append(cells)
@@ -1153,16 +1161,15 @@ def _long_horizon_tables(entries: list[Entry]) -> list[Table]:
         note += (
             f" In the agents' commands the scripted experts did {', '.join(experts)}, the "
             "subtasks their stream did not train: 'subtasks' and 'not yet done' are over the "
-            "agents' own subtasks, and the whole command needs those to succeed where the "
-            "command puts them."
+            "agents' own subtasks (the experts' row over the same ones), and the whole command "
+            "needs those to succeed where the command puts them."
         )
     header = ["command", "order", "agent", "seeds", "whole command", "subtasks", "not yet done"]
     out = [Table("Long-horizon commands with the trained agents", header, rows, note)]
     agents = list(by([e for es in _commands(entries).values() for e in es], method_of))
-    step_note = (
-        "Success per subtask, leaving out those already done at their first step; expert: "
-        "done by the scripted expert in that agent's commands."
-    )
+    step_note = "Success per subtask, leaving out those already done at their first step."
+    if experts:
+        step_note += " expert: done by the scripted expert in that agent's commands."
     out.append(
         Table(
             "Per subtask",
@@ -1186,7 +1193,7 @@ def _long_horizon_headline(entries: list[Entry], scale: str) -> list[HeadlineRow
                 continue
             est = aggregate_seeds([e.extras["compose"]["command_success_rate"] for e in legion])
             name = "LEGION" if method == "legion" else method
-            experts = _experts_for(legion[0])
+            experts = sorted({t for e in legion for t in _experts_for(e)})
             helped = f", the experts doing {len(experts)} untrained subtasks" if experts else ""
             rows.append(
                 HeadlineRow(
