@@ -289,8 +289,11 @@ def test_the_remedies_goal_table_judges_each_criterion_of_the_best_variant():
         *(entry("perfect-memory", s, [0.95, 0.60, 0.95, 0.60, 0.95][s], 0.1) for s in seeds),
         *(entry("finetune", s, 0.25, 0.40) for s in seeds),
     ]
+    # a variant with a higher P(T) on one seed does not become the best
+    entries.append(entry("legion+heads", 0, 0.99, 0.0))
     goal = next(t for t in get_experiment("remedies").tables(entries) if "goal" in t.title)
     rows = {r[0]: r for r in goal.rows}
+    assert "legion+clone is the LEGION variant with the highest mean P(T)" in goal.note
     assert rows["P(T) of legion+clone"][1:] == ["≥ 0.80", "0.87 [0.86, 0.88], 5 seeds", "met"]
     assert rows["forgetting of legion+clone"][3] == "met"
     assert rows["legion+clone − packnet, paired"][2] == "0.15, 5 seeds"  # the same in every seed

@@ -870,9 +870,16 @@ GOAL_SEEDS, GOAL_FINAL, GOAL_FORGETTING, GOAL_FINETUNE_FORGETTING = 5, 0.8, 0.05
 
 
 def best_variant(groups: dict[str, list[Entry]]) -> str | None:
-    """The LEGION variant (the paper's included) with the highest mean P(T) over its seeds."""
+    """The LEGION variant (the paper's included) with the highest mean P(T) among those with
+    the most seeds: a variant screened on fewer seeds does not displace one run on all of
+    them by the luck of one seed (the recipe runs every variant on seeds 0-2, then the best
+    on 3-4)."""
     legion = [k for k in groups if k.startswith("legion")]
-    return max(legion, key=lambda k: np.mean([e.final for e in groups[k]])) if legion else None
+    if not legion:
+        return None
+    most = max(len(groups[k]) for k in legion)
+    eligible = [k for k in legion if len(groups[k]) == most]
+    return max(eligible, key=lambda k: np.mean([e.final for e in groups[k]]))
 
 
 def _remedy_goal_table(groups: dict[str, list[Entry]]) -> Table | None:
@@ -936,7 +943,8 @@ def _remedy_goal_table(groups: dict[str, list[Entry]]) -> Table | None:
             if few < GOAL_SEEDS
             else ""
         )
-        + f"{best} is the LEGION variant with the highest mean P(T). Means over seeds with 95 % "
+        + f"{best} is the LEGION variant with the highest mean P(T) among those with the most "
+        f"seeds ({len(es)}). Means over seeds with 95 % "
         "bootstrap intervals; a paired difference is over the seeds both methods have."
     )
     header = ["criterion", "target", "measured", "verdict"]
