@@ -149,7 +149,7 @@ def test_borrowed_trials_are_read_from_the_lenders_results_as_the_borrowers_vari
     assert goal.title == "The goal: LEGION's best variant"
     by_name = {r[0]: r for r in paired.rows}
     # the stand-in is legion's own summaries: paired on the two shared seeds, exactly zero
-    assert by_name["legion+clone"][1] == "2" and by_name["legion+clone"][3] == "inside the noise"
+    assert by_name["legion+clone"][1] == "2" and by_name["legion+clone"][3] == "too few pairs"
     written = build(exp, "cpu", own, tmp_path / "docs", "legion reproduce remedies --build-only")
     assert "main's trials of the same seeds" in Path(written["markdown"]).read_text()
     # the borrowed cells alone (the borrower's own sweep not gathered yet)
@@ -382,6 +382,22 @@ def test_orders_tables_pair_each_order_with_easy_to_hard_on_the_same_seeds():
     assert pairs.rows == [["reverse", "3", "-0.20", "0.10", "-0.25", "outside"]]
     # without the easy-to-hard order there is nothing to pair against
     assert len(get_experiment("orders").tables(entries[3:6])) == 2
+
+
+def test_a_paired_comparison_of_fewer_than_three_pairs_gives_no_verdict():
+    from legion.metrics.statistics import paired_difference
+    from legion.report.tables import fmt_noise
+
+    d = paired_difference([0.9, 0.8], [0.5, 0.4])
+    assert fmt_noise(d, 2) == "too few pairs"
+    assert fmt_noise(paired_difference([0.9, 0.8, 0.7], [0.5, 0.4, 0.3]), 3) == "outside"
+    assert fmt_noise(paired_difference([0.9, 0.3, 0.5], [0.5, 0.4, 0.6]), 3) == "inside the noise"
+    s = committed("legion", 0)
+    entries = [Entry({"agent": "legion", "seed": str(i)}, s) for i in range(3)] + [
+        Entry({"agent": "finetune", "seed": "0"}, s)
+    ]
+    table = next(t for t in get_experiment("main").tables(entries) if "Paired" in t.title)
+    assert table.rows == [["finetune", "1", "0.00", "too few pairs"]]
 
 
 def test_fewshot_improvement_is_the_mean_over_tasks_in_percent():

@@ -101,6 +101,19 @@ def fmt_ci(estimate: Estimate | SeedSummary, digits: int = 2) -> str:
     return f"{fmt(value, digits)} [{fmt(low, digits)}, {fmt(high, digits)}]"
 
 
+#: The fewest pairs whose bootstrap interval a paired comparison is read by: with one or two
+#: the interval is the value itself or nearly, so no verdict is given.
+MIN_PAIRS = 3
+
+
+def fmt_noise(estimate: Estimate, pairs: int) -> str:
+    """A paired difference's verdict: ``inside the noise`` (0 in its interval), ``outside``,
+    or ``too few pairs`` below :data:`MIN_PAIRS`."""
+    if pairs < MIN_PAIRS:
+        return "too few pairs"
+    return "inside the noise" if estimate.ci_low <= 0.0 <= estimate.ci_high else "outside"
+
+
 def _aggregate(values: np.ndarray) -> SeedSummary:
     return aggregate_seeds(values)
 

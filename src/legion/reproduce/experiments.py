@@ -37,7 +37,7 @@ from legion.errors import LegionError, closest
 from legion.metrics.aggregate import aggregate_seeds
 from legion.metrics.statistics import paired_difference
 from legion.report.render import FigureItem
-from legion.report.tables import Table, fmt_ci
+from legion.report.tables import Table, fmt_ci, fmt_noise
 from legion.reproduce.mechanisms import mechanism_figure, mechanism_table, probe_table
 from legion.sweep.spec import SweepSpec
 from legion.train.config import CPU_STREAM, TABLE_STREAM
@@ -319,11 +319,11 @@ def _paired_table(title: str, groups: dict[str, list[Entry]], ref: str) -> Table
         d, seeds = paired(es, groups[ref], lambda e: e.final)
         if d is None:
             continue
-        inside = d.ci_low <= 0.0 <= d.ci_high
-        rows.append([name, str(len(seeds)), fmt_ci(d), "inside the noise" if inside else "outside"])
+        rows.append([name, str(len(seeds)), fmt_ci(d), fmt_noise(d, len(seeds))])
     note = (
         f"Per-seed P(T) of each method minus {ref}'s on the same seeds, with a bootstrap over "
-        "the pairs (legion.metrics.paired_difference); inside the noise: 0 is in the interval."
+        "the pairs (legion.metrics.paired_difference); inside the noise: 0 is in the interval; "
+        "too few pairs: fewer than 3."
     )
     return Table(title, ["method", "pairs", f"Δ P(T) vs {ref}", "difference"], rows, note)
 
@@ -476,7 +476,6 @@ def _orders_tables(entries: list[Entry]) -> list[Table]:
             [e for e in base if math.isfinite(forgetting(e))],
             forgetting,
         )
-        inside = d.ci_low <= 0.0 <= d.ci_high
         rows.append(
             [
                 order,
@@ -484,7 +483,7 @@ def _orders_tables(entries: list[Entry]) -> list[Table]:
                 fmt_ci(d),
                 "NA" if f is None else fmt_ci(f),
                 f"{ORDER_PAPER[order] - ORDER_PAPER['easy-to-hard']:+.2f}",
-                "inside the noise" if inside else "outside",
+                fmt_noise(d, len(seeds)),
             ]
         )
     if rows:
@@ -492,7 +491,8 @@ def _orders_tables(entries: list[Entry]) -> list[Table]:
             "LEGION's per-seed P(T) and forgetting in each order minus its own in the "
             "easy-to-hard order on the same seeds (the same evaluation layouts), with a "
             "bootstrap over the pairs (legion.metrics.paired_difference); inside the noise: 0 "
-            "is in the interval. Paper: the same difference in the authors' curves."
+            "is in the interval; too few pairs: fewer than 3. Paper: the same difference in the "
+            "authors' curves."
         )
         header = ["order", "pairs", "Δ P(T)", "Δ forgetting", "paper Δ P(T)", "difference"]
         tables.append(Table("LEGION's orders against easy-to-hard, paired", header, rows, note))
@@ -609,21 +609,15 @@ def _fewshot_tables(entries: list[Entry]) -> list[Table]:
                 d, seeds = paired(has(groups["legion"]), has(es), lambda e, p=p: improvement(e, p))
                 if d is None:
                     continue
-                inside = d.ci_low <= 0.0 <= d.ci_high
                 paired_rows.append(
-                    [
-                        name,
-                        p,
-                        str(len(seeds)),
-                        fmt_ci(d, 1),
-                        "inside the noise" if inside else "outside",
-                    ]
+                    [name, p, str(len(seeds)), fmt_ci(d, 1), fmt_noise(d, len(seeds))]
                 )
         if paired_rows:
             note = (
                 "LEGION's per-seed improvement (%, the mean over tasks) minus the method's on "
                 "the same seeds, with a bootstrap over the pairs "
-                "(legion.metrics.paired_difference); inside the noise: 0 is in the interval."
+                "(legion.metrics.paired_difference); inside the noise: 0 is in the interval; "
+                "too few pairs: fewer than 3."
             )
             header = ["method", "exposures", "pairs", "Δ improvement, LEGION − it", "difference"]
             tables.append(
@@ -823,7 +817,7 @@ def _ablation_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
     for name, es in groups.items():
         if name == "full" or "full" not in groups:
             continue
-        d, _ = paired(es, groups["full"], lambda e: e.final)
+        d, seeds = paired(es, groups["full"], lambda e: e.final)
         if d is None:
             continue
         out.append(
@@ -832,8 +826,8 @@ def _ablation_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
                 f"Δ P(T), {name} − full",
                 "< 0 (Suppl. 3.3-3.4)",
                 fmt_ci(d),
-                "inside the noise"
-                if d.ci_low <= 0 <= d.ci_high
+                fmt_noise(d, len(seeds))
+                if fmt_noise(d, len(seeds)) != "outside"
                 else ("lower" if d.value < 0 else "higher"),
             )
         )
@@ -974,19 +968,15 @@ def _remedy_ablation_table(groups: dict[str, list[Entry]]) -> Table | None:
         if d is None:
             continue
         f, _ = paired(groups[best], es, forgetting)
-        inside = d.ci_low <= 0.0 <= d.ci_high
         off = ", ".join(sorted(on - remedy_switches(name)))
-        rows.append(
-            [off, name, str(len(seeds)), fmt_ci(d), fmt_ci(f)]
-            + ["inside the noise" if inside else "outside"]
-        )
+        rows.append([off, name, str(len(seeds)), fmt_ci(d), fmt_ci(f), fmt_noise(d, len(seeds))])
     if not rows:
         return None
     note = (
         f"Each row switches off the named settings of {best} (its remedies), which leaves the "
         "variant named; Δ is the per-seed difference of the best variant minus that variant "
         "on the seeds both have, with a bootstrap over the pairs; inside the noise: 0 is in "
-        "the interval."
+        "the interval; too few pairs: fewer than 3."
     )
     header = ["off", "leaves", "pairs", f"Δ P(T), {best} − it", "Δ forgetting", "difference"]
     return Table(f"The best variant ({best}) with its remedies off", header, rows, note)

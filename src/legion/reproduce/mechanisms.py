@@ -29,7 +29,7 @@ import numpy as np
 
 from legion.metrics.aggregate import aggregate_seeds
 from legion.metrics.statistics import paired_difference
-from legion.report.tables import Table, fmt_ci
+from legion.report.tables import Table, fmt_ci, fmt_noise
 
 if TYPE_CHECKING:
     from legion.reproduce.experiments import Entry
@@ -183,7 +183,7 @@ def probe_table(groups: dict[str, list[Entry]]) -> Table | None:
                 fmt_ci(aggregate_seeds(own)),
                 fmt_ci(aggregate_seeds(other)),
                 fmt_ci(d),
-                "inside the noise" if d.ci_low <= 0.0 <= d.ci_high else "outside",
+                fmt_noise(d, len(pairs)),
             ]
         )
     if not rows:
