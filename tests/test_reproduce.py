@@ -165,7 +165,7 @@ def test_borrowed_trials_are_read_from_the_lenders_results_as_the_borrowers_vari
 def test_main_tables_are_the_means_and_paired_differences_of_the_summaries(tmp_path):
     entries = load_entries(gathered(tmp_path, heldout_entries()))
     exp = get_experiment("main")
-    table, paired = exp.tables(entries)
+    table, paired, *_ = exp.tables(entries)  # then the learning tables
     rows = {r[0]: r for r in table.rows}
     mean = np.mean([committed("legion", s)["metrics"]["final_average_success"] for s in range(3)])
     assert rows["legion"][1] == "3" and rows["legion"][2].startswith(f"{mean:.2f} [")
@@ -232,7 +232,7 @@ def test_main_shows_multitask_mtsac_beside_the_lifelong_methods_as_their_referen
     assert [(e.agent, e.seed, e.settings.get("from")) for e in entries][-3:] == [
         ("mtsac", s, "multitask") for s in (0, 1, 2)
     ]
-    method, vs_legion, vs_mtsac = exp.tables(entries)
+    method, vs_legion, vs_mtsac, *_ = exp.tables(entries)
     rows = {r[0]: r for r in method.rows}
     mean = np.mean([summary["metrics"]["final_average_success"] for _, summary in mt[:3]])
     assert rows["mtsac"][2].startswith(f"{mean:.2f} [") and rows["mtsac"][3] == "NA"
@@ -382,6 +382,31 @@ def test_orders_tables_pair_each_order_with_easy_to_hard_on_the_same_seeds():
     assert pairs.rows == [["reverse", "3", "-0.20", "0.10", "-0.25", "outside"]]
     # without the easy-to-hard order there is nothing to pair against
     assert len(get_experiment("orders").tables(entries[3:6])) == 2
+
+
+def test_learning_each_task_reads_the_diagonal_and_pairs_it_with_fine_tuning():
+    from legion.reproduce.experiments import own_end
+
+    def run(agent, seed, diagonal):
+        s = copy.deepcopy(committed("legion", 0))
+        loop = s["metrics"]["loops"][-1]
+        n = len(loop["tasks"])
+        loop["success"] = [[diagonal[i] if i == j else 0.0 for j in range(n)] for i in range(n)]
+        return Entry({"agent": agent, "seed": str(seed)}, s)
+
+    tasks = committed("legion", 0)["metrics"]["loops"][-1]["tasks"]
+    entries = [run("finetune", s, [0.9, 1.0, 0.8]) for s in range(3)]
+    entries += [run("legion", s, [0.6 + 0.1 * s, 1.0, 0.8]) for s in range(3)]
+    assert own_end(entries[3]) == dict(zip(tasks, [0.6, 1.0, 0.8]))
+    tables = {t.title: t for t in get_experiment("main").tables(entries)}
+    learned = tables["Learning each task: success at the end of its own training"]
+    assert learned.header == ["method", "seeds", "mean", *tasks]
+    assert learned.rows[0][2:] == ["0.90", "0.90", "1.00", "0.80"]
+    (legion,) = tables["Learning each task, paired against finetune"].rows
+    # the first task 0.3, 0.2, 0.1 below fine-tuning's: -0.20 on it, -0.07 on the mean
+    assert legion[:3] == ["legion", "3", legion[2]] and legion[2].startswith("-0.07 [")
+    assert legion[3].startswith("-0.20 [") and legion[4:6] == ["0.00", "0.00"]
+    assert legion[-1] == "outside"
 
 
 def test_a_paired_comparison_of_fewer_than_three_pairs_gives_no_verdict():

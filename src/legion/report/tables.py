@@ -96,7 +96,11 @@ def fmt_ci(estimate: Estimate | SeedSummary, digits: int = 2) -> str:
         value, low, high = estimate.value, estimate.ci_low, estimate.ci_high
     if value is None or not math.isfinite(float(value)):
         return "NA"
-    if not (math.isfinite(float(low)) and math.isfinite(float(high))) or low == high == value:
+    if not (math.isfinite(float(low)) and math.isfinite(float(high))):
+        return fmt(value, digits)
+    if math.isclose(low, high, rel_tol=1e-9, abs_tol=1e-12) and math.isclose(
+        value, low, rel_tol=1e-9, abs_tol=1e-12
+    ):  # a collapsed interval (every seed the same value, up to rounding in the mean)
         return fmt(value, digits)
     return f"{fmt(value, digits)} [{fmt(low, digits)}, {fmt(high, digits)}]"
 

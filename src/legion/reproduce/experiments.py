@@ -328,6 +328,71 @@ def _paired_table(title: str, groups: dict[str, list[Entry]], ref: str) -> Table
     return Table(title, ["method", "pairs", f"Δ P(T) vs {ref}", "difference"], rows, note)
 
 
+def own_end(e: Entry) -> dict[str, float]:
+    """Each task's success at the end of its own training on the last loop (the success
+    matrix's diagonal): how well a method learns a task, before anything can be forgotten."""
+    loop = (e.summary["metrics"].get("loops") or [{}])[-1]
+    tasks, success = loop.get("tasks") or [], loop.get("success") or []
+    return {t: float(success[i][i]) for i, t in enumerate(tasks) if i < len(success)}
+
+
+def _learning_tables(groups: dict[str, list[Entry]], ref: str = "finetune") -> list[Table]:
+    """Each task at the end of its own training, by method, and paired against ``ref``
+    (fine-tuning: the same SAC, each task started from the previous task's weights, with no
+    protection; for the first task plain SAC from scratch) on the same seeds."""
+    stream = [e for es in groups.values() for e in es if own_end(e)]
+    if not stream:
+        return []
+    tasks = list(own_end(stream[0]))
+
+    def mean(e: Entry) -> float:
+        values = own_end(e)
+        return float(np.mean([values[t] for t in tasks])) if values else math.nan
+
+    rows = [
+        [name, str(len(es)), fmt_ci(aggregate_seeds([mean(e) for e in es]))]
+        + [fmt_ci(aggregate_seeds([own_end(e).get(t, math.nan) for e in es])) for t in tasks]
+        for name, es in groups.items()
+        if any(own_end(e) for e in es)
+    ]
+    note = (
+        "Held-out success of each task at the end of its own training (the success matrix's "
+        "diagonal): how well each method learns a task within its budget, before later "
+        "tasks can take it away; mean over seeds, 95 % bootstrap interval."
+    )
+    out = [
+        Table(
+            "Learning each task: success at the end of its own training",
+            ["method", "seeds", "mean", *tasks],
+            rows,
+            note,
+        )
+    ]
+    if ref not in groups:
+        return out
+    paired_rows = []
+    for name, es in groups.items():
+        if name == ref:
+            continue
+        have = [e for e in es if own_end(e)]
+        d, seeds = paired(have, groups[ref], mean)
+        if d is None:
+            continue
+        cells = [fmt_ci(paired(have, groups[ref], lambda e, t=t: own_end(e)[t])[0]) for t in tasks]
+        paired_rows.append([name, str(len(seeds)), fmt_ci(d), *cells, fmt_noise(d, len(seeds))])
+    if paired_rows:
+        note = (
+            f"Each method's success at the end of each task's own training minus {ref}'s on "
+            f"the same seeds ({ref}: the same SAC with no protection, so for the first task "
+            "plain SAC from scratch), with a bootstrap over the pairs; < 0: the method learns "
+            "the task less well within its budget. The verdict is the mean's; too few pairs: "
+            "fewer than 3."
+        )
+        header = ["method", "pairs", "Δ mean", *(f"Δ {t}" for t in tasks), "difference"]
+        out.append(Table(f"Learning each task, paired against {ref}", header, paired_rows, note))
+    return out
+
+
 # ---------------------------------------------------------------------- main
 
 
@@ -355,7 +420,8 @@ def _main_tables(entries: list[Entry]) -> list[Table]:
     ]
     p = _paired_table("Paired against LEGION", groups, "legion")
     m = _paired_table(f"Paired against {MT_REFERENCE} (all tasks at once)", groups, MT_REFERENCE)
-    return out + [t for t in (p, m) if t is not None] + _mechanism_tables(groups)
+    out += [t for t in (p, m) if t is not None]
+    return out + _learning_tables(groups) + _mechanism_tables(groups)
 
 
 def _mechanism_tables(groups: dict[str, list[Entry]]) -> list[Table]:
@@ -993,7 +1059,7 @@ def _remedy_tables(entries: list[Entry]) -> list[Table]:
     p = _paired_table("Paired against the paper's LEGION", groups, "legion")
     ablation = _remedy_ablation_table(groups)
     out += [t for t in (goal, p, ablation) if t is not None]
-    return out + _mechanism_tables(groups)
+    return out + _learning_tables(groups) + _mechanism_tables(groups)
 
 
 def _remedy_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
