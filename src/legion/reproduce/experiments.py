@@ -309,23 +309,45 @@ def _method_table(title: str, groups: dict[str, list[Entry]], note: str) -> Tabl
     return Table(title, header, rows, note)
 
 
+def against(
+    groups: dict[str, list[Entry]], ref: str, value: Callable[[Entry], float]
+) -> list[tuple[str, Any, list[int]]]:
+    """Every group but ``ref`` paired with it: (name, the paired difference of ``value``, the
+    shared seeds), for the groups that share a seed with it."""
+    out = []
+    for name, es in groups.items():
+        if name != ref and ref in groups:
+            d, seeds = paired(es, groups[ref], value)
+            if d is not None:
+                out.append((name, d, seeds))
+    return out
+
+
 def _paired_table(title: str, groups: dict[str, list[Entry]], ref: str) -> Table | None:
     if ref not in groups:
         return None
-    rows = []
-    for name, es in groups.items():
-        if name == ref:
-            continue
-        d, seeds = paired(es, groups[ref], lambda e: e.final)
-        if d is None:
-            continue
-        rows.append([name, str(len(seeds)), fmt_ci(d), fmt_noise(d, len(seeds))])
+    rows = [
+        [name, str(len(seeds)), fmt_ci(d), fmt_noise(d, len(seeds))]
+        for name, d, seeds in against(groups, ref, lambda e: e.final)
+    ]
     note = (
         f"Per-seed P(T) of each method minus {ref}'s on the same seeds, with a bootstrap over "
         "the pairs (legion.metrics.paired_difference); inside the noise: 0 is in the interval; "
         "too few pairs: fewer than 3."
     )
     return Table(title, ["method", "pairs", f"Δ P(T) vs {ref}", "difference"], rows, note)
+
+
+def final_of(e: Entry, task: str) -> float:
+    """A task's success at the end of the run (NaN where the run has no such task)."""
+    return float(e.summary["metrics"]["final_success"].get(task, math.nan))
+
+
+def task_cells(
+    es: list[Entry], tasks: list[str], value: Callable[[Entry, str], float] = final_of
+) -> list[str]:
+    """Per task, ``value(entry, task)``'s mean [95 % interval] over the entries' seeds."""
+    return [fmt_ci(aggregate_seeds([value(e, t) for e in es])) for t in tasks]
 
 
 def own_end(e: Entry) -> dict[str, float]:
@@ -351,7 +373,7 @@ def _learning_tables(groups: dict[str, list[Entry]], ref: str = "finetune") -> l
 
     rows = [
         [name, str(len(es)), fmt_ci(aggregate_seeds([mean(e) for e in es]))]
-        + [fmt_ci(aggregate_seeds([own_end(e).get(t, math.nan) for e in es])) for t in tasks]
+        + task_cells(es, tasks, lambda e, t: own_end(e).get(t, math.nan))
         for name, es in groups.items()
         if any(own_end(e) for e in es)
     ]
@@ -370,15 +392,12 @@ def _learning_tables(groups: dict[str, list[Entry]], ref: str = "finetune") -> l
     ]
     if ref not in groups:
         return out
+    have = {name: [e for e in es if own_end(e)] for name, es in groups.items()}
     paired_rows = []
-    for name, es in groups.items():
-        if name == ref:
-            continue
-        have = [e for e in es if own_end(e)]
-        d, seeds = paired(have, groups[ref], mean)
-        if d is None:
-            continue
-        cells = [fmt_ci(paired(have, groups[ref], lambda e, t=t: own_end(e)[t])[0]) for t in tasks]
+    for name, d, seeds in against(have, ref, mean):
+        cells = [
+            fmt_ci(paired(have[name], have[ref], lambda e, t=t: own_end(e)[t])[0]) for t in tasks
+        ]
         paired_rows.append([name, str(len(seeds)), fmt_ci(d), *cells, fmt_noise(d, len(seeds))])
     if paired_rows:
         note = (
@@ -507,18 +526,7 @@ def _orders_tables(entries: list[Entry]) -> list[Table]:
     tables = [Table("Final average success by order", header, rows, note)]
     first = next((es[0] for name, es in groups.items() if name.endswith("easy-to-hard")), None)
     tasks = list((first or entries[0]).summary["stream"]["tasks"]) if entries else []
-    per_task = [
-        [name, str(len(es))]
-        + [
-            fmt_ci(
-                aggregate_seeds(
-                    [e.summary["metrics"]["final_success"].get(t, math.nan) for e in es]
-                )
-            )
-            for t in tasks
-        ]
-        for name, es in groups.items()
-    ]
+    per_task = [[name, str(len(es)), *task_cells(es, tasks)] for name, es in groups.items()]
     tables.append(
         Table(
             "Each task's success at the end of the stream, by order",
@@ -1097,15 +1105,7 @@ def _multitask_tables(entries: list[Entry]) -> list[Table]:
     groups = by(entries, lambda e: e.agent)
     tasks = list(entries[0].summary["metrics"]["final_success"]) if entries else []
     rows = [
-        [name, str(len(es)), fmt_ci(aggregate_seeds([e.final for e in es]))]
-        + [
-            fmt_ci(
-                aggregate_seeds(
-                    [e.summary["metrics"]["final_success"].get(t, math.nan) for e in es]
-                )
-            )
-            for t in tasks
-        ]
+        [name, str(len(es)), fmt_ci(aggregate_seeds([e.final for e in es])), *task_cells(es, tasks)]
         for name, es in groups.items()
     ]
     note = (
