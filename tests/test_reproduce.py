@@ -358,7 +358,7 @@ def test_orders_tables_pair_each_order_with_easy_to_hard_on_the_same_seeds():
         *(run("legion", reverse, s, 0.6 + 0.05 * s, 0.1) for s in range(3)),
         *(run("finetune", easy, s, 0.3, 0.7) for s in range(3)),
     ]
-    final, per_task, pairs = get_experiment("orders").tables(entries)
+    final, per_task, pairs, learned, learned_pairs = get_experiment("orders").tables(entries)
     rows = {r[0]: r for r in final.rows}
     assert rows["legion, easy-to-hard"][5] == "0.82" and rows["legion, reverse"][5] == "0.57"
     assert rows["finetune, easy-to-hard"][5] == "-"  # the paper's orders are LEGION's
@@ -378,10 +378,18 @@ def test_orders_tables_pair_each_order_with_easy_to_hard_on_the_same_seeds():
     gap = copy.deepcopy(entries[3].summary)
     gap["metrics"]["loops"][-1]["mean_forgetting"] = None
     holed = [*entries[:3], Entry(entries[3].settings, gap), *entries[4:]]
-    _, _, pairs = get_experiment("orders").tables(holed)
+    _, _, pairs, *_ = get_experiment("orders").tables(holed)
     assert pairs.rows == [["reverse", "3", "-0.20", "0.10", "-0.25", "outside"]]
+    # each task at its own end, LEGION's orders only, reverse paired with easy-to-hard
+    assert [r[0] for r in learned.rows] == ["legion, easy-to-hard", "legion, reverse"]
+    assert learned_pairs.rows[0][:2] == ["legion, reverse", "3"]
     # without the easy-to-hard order there is nothing to pair against
-    assert len(get_experiment("orders").tables(entries[3:6])) == 2
+    alone = get_experiment("orders").tables(entries[3:6])
+    assert [t.title for t in alone] == [
+        "Final average success by order",
+        "Each task's success at the end of the stream, by order",
+        "Learning each task: success at the end of its own training",
+    ]
 
 
 def test_learning_each_task_reads_the_diagonal_and_pairs_it_with_fine_tuning():

@@ -358,10 +358,18 @@ def own_end(e: Entry) -> dict[str, float]:
     return {t: float(success[i][i]) for i, t in enumerate(tasks) if i < len(success)}
 
 
-def _learning_tables(groups: dict[str, list[Entry]], ref: str = "finetune") -> list[Table]:
-    """Each task at the end of its own training, by method, and paired against ``ref``
-    (fine-tuning: the same SAC, each task started from the previous task's weights, with no
-    protection; for the first task plain SAC from scratch) on the same seeds."""
+#: What the default reference of :func:`_learning_tables` is.
+FINETUNE_REF = (
+    "finetune: the same SAC with no protection, so for the first task plain SAC from scratch"
+)
+
+
+def _learning_tables(
+    groups: dict[str, list[Entry]], ref: str = "finetune", about: str = FINETUNE_REF
+) -> list[Table]:
+    """Each task at the end of its own training, by method, and paired against ``ref`` on the
+    same seeds (``about`` says what the reference is: by default fine-tuning, the same SAC,
+    each task started from the previous task's weights with no protection)."""
     stream = [e for es in groups.values() for e in es if own_end(e)]
     if not stream:
         return []
@@ -402,9 +410,8 @@ def _learning_tables(groups: dict[str, list[Entry]], ref: str = "finetune") -> l
     if paired_rows:
         note = (
             f"Each method's success at the end of each task's own training minus {ref}'s on "
-            f"the same seeds ({ref}: the same SAC with no protection, so for the first task "
-            "plain SAC from scratch), with a bootstrap over the pairs; < 0: the method learns "
-            "the task less well within its budget. The verdict is the mean's; too few pairs: "
+            f"the same seeds ({about}), with a bootstrap over the pairs; < 0: the task is "
+            "learned less well within its budget. The verdict is the mean's; too few pairs: "
             "fewer than 3."
         )
         header = ["method", "pairs", "Δ mean", *(f"Δ {t}" for t in tasks), "difference"]
@@ -570,7 +577,12 @@ def _orders_tables(entries: list[Entry]) -> list[Table]:
         )
         header = ["order", "pairs", "Δ P(T)", "Δ forgetting", "paper Δ P(T)", "difference"]
         tables.append(Table("LEGION's orders against easy-to-hard, paired", header, rows, note))
-    return tables
+    legion = {k: v for k, v in groups.items() if k.startswith("legion, ")}
+    about = (
+        "where each task comes at another place in the stream; in easy-to-hard reach comes "
+        "first, in reverse last"
+    )
+    return tables + _learning_tables(legion, "legion, easy-to-hard", about)
 
 
 def _orders_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
