@@ -291,6 +291,12 @@ def test_the_remedies_goal_table_judges_each_criterion_of_the_best_variant():
     ]
     # a variant with a higher P(T) on one seed does not become the best
     entries.append(entry("legion+heads", 0, 0.99, 0.0))
+    # during the screen (variants on seeds 0-2, the paper's LEGION borrowed on 0-4) the
+    # variants are compared on seeds 0-2: the best screened one, not the 5-seed LEGION
+    screen = [e for e in entries if not (e.settings["variant"] == "legion+clone" and e.seed > 2)]
+    screen += [entry("legion+balanced", s, 0.80, 0.0) for s in range(3)]
+    screened = next(t for t in get_experiment("remedies").tables(screen) if "goal" in t.title)
+    assert screened.rows[0][0] == "P(T) of legion+clone" and "(seeds 0-2)" in screened.note
     goal = next(t for t in get_experiment("remedies").tables(entries) if "goal" in t.title)
     rows = {r[0]: r for r in goal.rows}
     assert "legion+clone is the LEGION variant with the highest mean P(T)" in goal.note
@@ -349,7 +355,13 @@ def test_orders_tables_pair_each_order_with_easy_to_hard_on_the_same_seeds():
         s["stream"] = {**s["stream"], "tasks": list(tasks), "name": "custom"}
         s["metrics"]["final_average_success"] = final
         s["metrics"]["final_success"] = {t: final for t in tasks}
-        s["metrics"]["loops"][-1].update(mean_forgetting=forget, mean_forward_transfer=0.1)
+        # each task's success at its own end: 1.0 for the first task of the stream, then
+        # 0.1 less at every later place (the matrix in the stream's order, as a run writes it)
+        n = len(tasks)
+        success = [[1.0 - 0.1 * i if i == j else 0.0 for j in range(n)] for i in range(n)]
+        s["metrics"]["loops"][-1].update(
+            tasks=list(tasks), success=success, mean_forgetting=forget, mean_forward_transfer=0.1
+        )
         return Entry({"agent": agent, "seed": str(seed)}, s)
 
     easy, reverse = list(CPU_TASKS), list(CPU_TASKS[::-1])
@@ -382,7 +394,11 @@ def test_orders_tables_pair_each_order_with_easy_to_hard_on_the_same_seeds():
     assert pairs.rows == [["reverse", "3", "-0.20", "0.10", "-0.25", "outside"]]
     # each task at its own end, LEGION's orders only, reverse paired with easy-to-hard
     assert [r[0] for r in learned.rows] == ["legion, easy-to-hard", "legion, reverse"]
+    assert learned.header[3:] == list(CPU_TASKS)  # the reference's (easy-to-hard) order
+    assert learned.rows[1][3:] == ["0.70", "0.80", "0.90", "1.00"]  # reverse: reach last
+    # per task by name: reach 0.70 - 1.00, drawer-close 0.80 - 0.90, ... coffee-button +0.30
     assert learned_pairs.rows[0][:2] == ["legion, reverse", "3"]
+    assert learned_pairs.rows[0][3:7] == ["-0.30", "-0.10", "0.10", "0.30"]
     # without the easy-to-hard order there is nothing to pair against
     alone = get_experiment("orders").tables(entries[3:6])
     assert [t.title for t in alone] == [
@@ -412,7 +428,7 @@ def test_learning_each_task_reads_the_diagonal_and_pairs_it_with_fine_tuning():
     assert learned.rows[0][2:] == ["0.90", "0.90", "1.00", "0.80"]
     (legion,) = tables["Learning each task, paired against finetune"].rows
     # the first task 0.3, 0.2, 0.1 below fine-tuning's: -0.20 on it, -0.07 on the mean
-    assert legion[:3] == ["legion", "3", legion[2]] and legion[2].startswith("-0.07 [")
+    assert legion[:2] == ["legion", "3"] and legion[2].startswith("-0.07 [")
     assert legion[3].startswith("-0.20 [") and legion[4:6] == ["0.00", "0.00"]
     assert legion[-1] == "outside"
 

@@ -37,7 +37,7 @@ from legion.errors import LegionError, closest
 from legion.metrics.aggregate import aggregate_seeds
 from legion.metrics.statistics import paired_difference
 from legion.report.render import FigureItem
-from legion.report.tables import Table, fmt_ci, fmt_noise
+from legion.report.tables import MIN_PAIRS, Table, fmt_ci, fmt_noise
 from legion.reproduce.mechanisms import mechanism_figure, mechanism_table, probe_table
 from legion.sweep.spec import SweepSpec
 from legion.train.config import CPU_STREAM, TABLE_STREAM
@@ -373,22 +373,26 @@ def _learning_tables(
     stream = [e for es in groups.values() for e in es if own_end(e)]
     if not stream:
         return []
-    tasks = list(own_end(stream[0]))
+    first = next((e for e in groups.get(ref, []) if own_end(e)), stream[0])
+    tasks = list(own_end(first))  # in the reference's order
 
     def mean(e: Entry) -> float:
         values = own_end(e)
-        return float(np.mean([values[t] for t in tasks])) if values else math.nan
+        return float(np.mean([values[t] for t in tasks]))
 
+    # the runs that have every task's diagonal (a multi-task run has none: left out)
+    have = {name: [e for e in es if set(tasks) <= set(own_end(e))] for name, es in groups.items()}
     rows = [
         [name, str(len(es)), fmt_ci(aggregate_seeds([mean(e) for e in es]))]
-        + task_cells(es, tasks, lambda e, t: own_end(e).get(t, math.nan))
-        for name, es in groups.items()
-        if any(own_end(e) for e in es)
+        + task_cells(es, tasks, lambda e, t: own_end(e)[t])
+        for name, es in have.items()
+        if es
     ]
     note = (
         "Held-out success of each task at the end of its own training (the success matrix's "
         "diagonal): how well each method learns a task within its budget, before later "
-        "tasks can take it away; mean over seeds, 95 % bootstrap interval."
+        "tasks can take it away; mean over seeds, 95 % bootstrap interval. Runs trained on "
+        "every task at once have no such diagonal and are left out."
     )
     out = [
         Table(
@@ -398,9 +402,8 @@ def _learning_tables(
             note,
         )
     ]
-    if ref not in groups:
+    if not have.get(ref):
         return out
-    have = {name: [e for e in es if own_end(e)] for name, es in groups.items()}
     paired_rows = []
     for name, d, seeds in against(have, ref, mean):
         cells = [
@@ -950,16 +953,36 @@ GOAL_SEEDS, GOAL_FINAL, GOAL_FORGETTING, GOAL_FINETUNE_FORGETTING = 5, 0.8, 0.05
 
 
 def best_variant(groups: dict[str, list[Entry]]) -> str | None:
-    """The LEGION variant (the paper's included) with the highest mean P(T) among those with
-    the most seeds: a variant screened on fewer seeds does not displace one run on all of
-    them by the luck of one seed (the recipe runs every variant on seeds 0-2, then the best
-    on 3-4)."""
+    """The LEGION variant (the paper's included) with the highest mean P(T) over the seeds
+    that every variant of at least :data:`MIN_PAIRS` seeds has (every variant where none
+    has that many): the variants are compared on the same seeds, and one screened on a seed
+    or two does not displace the others by the luck of that seed. The recipe runs every
+    variant on seeds 0-2 (compared there), then the best on 3-4."""
     legion = [k for k in groups if k.startswith("legion")]
     if not legion:
         return None
-    most = max(len(groups[k]) for k in legion)
-    eligible = [k for k in legion if len(groups[k]) == most]
-    return max(eligible, key=lambda k: np.mean([e.final for e in groups[k]]))
+    eligible = [k for k in legion if len(groups[k]) >= MIN_PAIRS] or legion
+    shared = set.intersection(*({e.seed for e in groups[k]} for k in eligible))
+
+    def score(k: str) -> float:
+        values = [e.final for e in groups[k] if not shared or e.seed in shared]
+        return float(np.mean(values))
+
+    return max(eligible, key=score)
+
+
+def seed_list(seeds: list[int]) -> str:
+    """``0-4`` for a run of consecutive seeds, else ``0, 2, 3``."""
+    if seeds and seeds == list(range(seeds[0], seeds[-1] + 1)) and len(seeds) > 2:
+        return f"seeds {seeds[0]}-{seeds[-1]}"
+    return "seed" + ("s " if len(seeds) != 1 else " ") + ", ".join(map(str, seeds))
+
+
+def compared_on(groups: dict[str, list[Entry]]) -> list[int]:
+    """The seeds :func:`best_variant` compares the variants on."""
+    legion = [k for k in groups if k.startswith("legion")]
+    eligible = [k for k in legion if len(groups[k]) >= MIN_PAIRS] or legion
+    return sorted(set.intersection(*({e.seed for e in groups[k]} for k in eligible)))
 
 
 def _remedy_goal_table(groups: dict[str, list[Entry]]) -> Table | None:
@@ -1023,9 +1046,10 @@ def _remedy_goal_table(groups: dict[str, list[Entry]]) -> Table | None:
             if few < GOAL_SEEDS
             else ""
         )
-        + f"{best} is the LEGION variant with the highest mean P(T) among those with the most "
-        f"seeds ({len(es)}). Means over seeds with 95 % "
-        "bootstrap intervals; a paired difference is over the seeds both methods have."
+        + f"{best} is the LEGION variant with the highest mean P(T) on the seeds shared by "
+        f"every variant of at least {MIN_PAIRS} seeds ({seed_list(compared_on(groups))}). "
+        "Means over seeds with 95 % bootstrap intervals; a paired difference is over the "
+        "seeds both methods have."
     )
     header = ["criterion", "target", "measured", "verdict"]
     return Table("The goal: LEGION's best variant", header, rows, note)

@@ -191,7 +191,8 @@ def probe_table(groups: dict[str, list[Entry]]) -> Table | None:
     note = (
         "LEGION's probe at every task end (probe.csv): each task's held-out success under its "
         "own latent and its mean success under every other seen task's latent, over all task "
-        "ends, per seed; the difference is paired by seed. Near 0: the policy hardly uses z."
+        "ends, per seed; the difference is paired by seed. Near 0: the policy hardly uses z; "
+        "inside the noise: 0 is in the interval; too few pairs: fewer than 3."
     )
     header = ["method", "seeds", "own latent", "other latents", "Δ own − other", "difference"]
     return Table("How much the policy uses z: the probe", header, rows, note)
