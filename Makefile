@@ -4,6 +4,8 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 TORCH_INDEX ?=
+# test processes (pytest-xdist), one per core of a 2-core machine; each computes on one thread
+TEST_WORKERS ?= 2
 
 .PHONY: demo test test-slow lint format bench clean system-deps
 
@@ -36,7 +38,7 @@ system-deps:
 	.ci/system-deps
 
 test: $(STAMP) lint system-deps
-	$(BIN)/pytest -q -m "not slow" --durations=20
+	$(BIN)/pytest -q -m "not slow" -n $(TEST_WORKERS) --dist loadfile --durations=20
 
 test-slow: $(STAMP)
 	$(BIN)/pytest -q -m slow
