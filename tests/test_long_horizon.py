@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 
 from legion.errors import LegionError
-from legion.reproduce.build import build, load_entries
+from legion.reproduce.build import build, cell_name, load_entries
 from legion.reproduce.commands import COMMANDS, measure_command, measure_trials, scene_of
-from legion.reproduce.experiments import SCENE_STREAMS, fresh_rate, get_experiment
+from legion.reproduce.experiments import SCENE_STREAMS, Entry, fresh_rate, get_experiment
 from legion.train.config import resolve_config
 from legion.train.lifelong import make_learner
 from runtools import SMOKE_LEGION, SMOKE_STREAM
@@ -111,8 +111,6 @@ def test_the_subtasks_a_stream_does_not_train_are_left_to_the_experts():
 
 
 def test_the_tables_rate_the_agents_own_subtasks_and_mark_the_experts_ones():
-    from legion.reproduce.experiments import Entry
-
     def step(sid, successes, first=0):
         return {
             "id": sid,
@@ -164,3 +162,13 @@ def test_the_tables_rate_the_agents_own_subtasks_and_mark_the_experts_ones():
     assert headline.quantity == (
         "legion+clone 'clean the table' (random order, the experts doing 1 untrained subtasks)"
     )
+
+
+def test_a_report_names_a_scene_stream_by_its_grid_name():
+    """The long-horizon grid names its streams (``table``, ``coffee``): the report's sections
+    and figure files say ``legion+clone/table``, not the seven subtasks joined."""
+    spec = get_experiment("long-horizon").spec("cpu")
+    settings = {"variant": "legion+clone", "stream": SCENE_STREAMS["table"], "seed": "0"}
+    entry = Entry(settings=settings, summary={})
+    assert cell_name(entry, spec) == "legion+clone/table"
+    assert cell_name(entry) == f"legion+clone/{SCENE_STREAMS['table']}"

@@ -28,6 +28,7 @@ from legion.report import ReportOptions, build_report, load_run, make_report
 from legion.report.knowledge import select_visits
 from legion.report.reference import published_curve
 from legion.report.render import render_markdown
+from legion.report.runs import RunGroup
 from runtools import LEGION, legion
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -693,3 +694,17 @@ def test_a_run_line_names_the_machine_load_its_stretches_sampled():
     ]
     assert _load_text(stretches) == ", machine load 2.5 (max 4.0) on 2 CPUs"
     assert _load_text([{"cpu_model": "AMD EPYC"}]) == ""
+
+
+@pytest.mark.parametrize(
+    ("agent", "label", "slug"),
+    [
+        ("legion", "", "legion"),
+        ("legion", "legion+heads", "legion-heads"),
+        ("legion", "legion (legion.clone=true, +2 more)", "legion-legion-clone-true-2-more"),
+        ("perfect-memory", "", "perfect-memory"),
+        ("sac", "x" * 60, "x" * 40),
+    ],
+)
+def test_figure_files_are_named_by_the_groups_label(agent, label, slug):
+    assert RunGroup(agent=agent, runs=[], label=label).slug == slug

@@ -447,9 +447,10 @@ class RunGroup:
 
     @property
     def slug(self) -> str:
-        """A file-name-safe version of the method's name."""
-        keep = "".join(c if c.isalnum() or c in "-_" else "-" for c in self.agent)
-        return keep.strip("-") or "run"
+        """A file-name-safe version of the group's label (its method's name where it has
+        none), at most 40 characters: ``legion+heads`` → ``legion-heads``."""
+        keep = "".join(c if c.isalnum() or c in "_" else "-" for c in self.label or self.agent)
+        return "-".join(p for p in keep.split("-") if p)[:40].strip("-") or "run"
 
 
 def _flatten(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -30,6 +30,8 @@ from legion.reproduce.experiments import (
     Experiment,
     HeadlineRow,
 )
+from legion.sweep.spec import SweepSpec
+from legion.train.recipes import override_text
 
 
 def read_index(results: Path) -> list[tuple[dict[str, Any], Path]]:
@@ -148,10 +150,20 @@ def collect(experiment: Experiment, scale: str, results: Path) -> list[Entry]:
     return borrowed + own + references
 
 
-def cell_name(entry: Entry) -> str:
+def cell_name(entry: Entry, spec: SweepSpec | None = None) -> str:
     """The entry's cell of the experiment's grid, seed left out (``legion+clone``;
-    ``legion/reverse`` where the grid has two keys)."""
-    return "/".join(str(v) for k, v in entry.settings.items() if k not in ("seed", "from"))
+    ``legion/reverse`` where the grid has two keys); a named grid value by its name
+    (``legion+clone/table``, not the scene's whole stream)."""
+    names: dict[str, dict[str, str]] = {}
+    if spec is not None:
+        for key in spec.grid:
+            named = [(n, override_text(v)) for n, v in spec.axis(key) if n is not None]
+            names[key] = {text: n for n, text in named}
+    return "/".join(
+        names.get(k, {}).get(str(v), str(v))
+        for k, v in entry.settings.items()
+        if k not in ("seed", "from")
+    )
 
 
 def measure_after(experiment: Experiment, scale: str, root: Path, log=print) -> list[Path]:
@@ -191,6 +203,7 @@ def build(
     entries = collect(experiment, scale, results)
     if not entries:
         raise LegionError(f"{results}: no finished trial to build {experiment.name} from")
+    spec = experiment.spec(scale)
     rows = experiment.headline(entries, scale)
     tables = [headline_table(rows), *experiment.tables(entries)]
     options = ReportOptions(
@@ -198,10 +211,9 @@ def build(
         progress=False,
         title=f"{experiment.title} ({experiment.name}, {scale} scale)",
         reference=experiment.reference,
-        names={e.path: cell_name(e) for e in entries},
+        names={e.path: cell_name(e, spec) for e in entries},
     )
     report = make_report(load_runs([Path(e.path) for e in entries]), options)
-    spec = experiment.spec(scale)
     missing = [
         f"Not gathered yet: {folder} (run `legion reproduce {folder.name.rsplit('-', 1)[0]}`); "
         "its trials are missing from the tables."
