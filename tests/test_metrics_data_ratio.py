@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from legion.errors import LegionError
-from legion.metrics import data_ratio
+from legion.metrics import data_ratio, share_while_trained
 
 
 def perfect_memory_counts(n_tasks: int, records_per_task: int, batch: int) -> np.ndarray:
@@ -62,3 +62,48 @@ def test_bad_input():
         data_ratio([[1, 1]], steps=[0, 1])
     with pytest.raises(LegionError, match="strictly increasing"):
         data_ratio([[1, 1], [1, 1]], steps=[5, 5], smoothing_steps=10)
+
+
+def test_the_task_in_training_gets_its_closed_form_share_of_a_uniform_replay():
+    """Uniform replay of every stored transition: task k (1-based) holds r of (k - 1) R + r
+    stored transitions at its r-th record, so its mean share over its own window tends to
+    1 - (k - 1) ln(k / (k - 1)): 1, 0.307, 0.189, 0.137 for the first four tasks."""
+    n_tasks, per_task = 4, 2000
+    counts = perfect_memory_counts(n_tasks=n_tasks, records_per_task=per_task, batch=128)
+    steps = np.arange(1, n_tasks * per_task + 1) * 10.0
+    windows = [(k * per_task * 10.0, (k + 1) * per_task * 10.0) for k in range(n_tasks)]
+    got = share_while_trained(steps, counts, windows)
+    want = [1.0] + [1 - (k - 1) * np.log(k / (k - 1)) for k in range(2, n_tasks + 1)]
+    np.testing.assert_allclose(got, want, atol=1e-3)
+    np.testing.assert_allclose(got[1:], [0.307, 0.189, 0.137], atol=2e-3)
+
+
+def test_a_buffer_emptied_per_task_trains_on_the_current_task_only():
+    counts = np.repeat(np.eye(3), 5, axis=0) * 128  # five records per task, each all its own
+    steps = np.arange(1, 16) * 100.0
+    windows = [(0.0, 500.0), (500.0, 1000.0), (1000.0, 1500.0)]
+    np.testing.assert_allclose(share_while_trained(steps, counts, windows), [1.0, 1.0, 1.0])
+
+
+def test_a_window_without_records_is_nan_and_too_many_windows_raise():
+    counts = np.array([[1.0, 0.0], [1.0, 1.0]])
+    got = share_while_trained([10.0, 20.0], counts, [(0.0, 20.0), (20.0, 30.0)])
+    assert got[0] == pytest.approx(0.75) and np.isnan(got[1])
+    with pytest.raises(LegionError, match="3 windows for 2 task column"):
+        share_while_trained([10.0, 20.0], counts, [(0, 1), (1, 2), (2, 3)])
+    with pytest.raises(LegionError, match="steps: 1 step"):
+        share_while_trained([10.0], counts, [(0, 1)])
+
+
+def test_the_function_data_ratio_is_not_shadowed_by_its_module():
+    """``legion.metrics`` loads its names lazily; loading one name of the ``data_ratio``
+    module first must still leave ``legion.metrics.data_ratio`` the function."""
+    import subprocess
+    import sys
+
+    code = (
+        "from legion.metrics import share_while_trained\n"
+        "from legion.metrics import data_ratio\n"
+        "assert callable(data_ratio), data_ratio\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)

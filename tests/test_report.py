@@ -708,3 +708,14 @@ def test_a_run_line_names_the_machine_load_its_stretches_sampled():
 )
 def test_figure_files_are_named_by_the_groups_label(agent, label, slug):
     assert RunGroup(agent=agent, runs=[], label=label).slug == slug
+
+
+def test_an_interval_is_shown_only_where_it_differs_from_its_value_at_the_digits_shown():
+    from legion.report.tables import fmt_ci
+
+    assert fmt_ci(aggregate_seeds([0.5])) == "0.50"  # one seed
+    assert fmt_ci(aggregate_seeds([0.4575, 0.4577, 0.4576])) == "0.46"  # narrower than 0.01
+    assert fmt_ci(aggregate_seeds([1.0, 1.0, 1.0])) == "1.00"
+    wide = fmt_ci(aggregate_seeds([0.2, 0.5, 0.8]))
+    assert wide.startswith("0.50 [") and wide.endswith("]")
+    assert fmt_ci(aggregate_seeds([float("nan")])) == "NA"

@@ -37,6 +37,7 @@ if TYPE_CHECKING:
     )
     from legion.metrics.data_ratio import (
         data_ratio,
+        share_while_trained,
     )
     from legion.metrics.fewshot import (
         fewshot_improvement,
@@ -86,6 +87,7 @@ _EXPORTS = {
     "cw_performance": "continual_world",
     "success_auc": "continual_world",
     "data_ratio": "data_ratio",
+    "share_while_trained": "data_ratio",
     "fewshot_improvement": "fewshot",
     "fewshot_improvement_matrix": "fewshot",
     "loop_improvements": "fewshot",
@@ -136,6 +138,7 @@ __all__ = [
     "cw_forward_transfer_from_auc",
     "cw_performance",
     "data_ratio",
+    "share_while_trained",
     "fewshot_improvement",
     "fewshot_improvement_matrix",
     "forgetting",
@@ -162,9 +165,13 @@ def __getattr__(name: str) -> Any:
     module = _EXPORTS.get(name)
     if module is None:
         raise AttributeError(f"module 'legion.metrics' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"legion.metrics.{module}"), name)
-    globals()[name] = value
-    return value
+    loaded = importlib.import_module(f"legion.metrics.{module}")
+    # every name of that module at once: importing legion.metrics.data_ratio binds the
+    # package's ``data_ratio`` to the module, and the function of that name must win
+    for other, where in _EXPORTS.items():
+        if where == module:
+            globals()[other] = getattr(loaded, other)
+    return globals()[name]
 
 
 def __dir__() -> list[str]:

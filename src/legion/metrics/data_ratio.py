@@ -8,7 +8,7 @@ from numpy.typing import ArrayLike
 from legion.errors import LegionError
 from legion.metrics._validate import FloatArray, as_float_array, check_finite, check_steps
 
-__all__ = ["data_ratio"]
+__all__ = ["data_ratio", "share_while_trained"]
 
 
 def data_ratio(
@@ -54,3 +54,29 @@ def data_ratio(
         record = int(np.argmax(totals[:, 0] <= 0))
         raise LegionError(f"counts: record {record} has no data, its shares are undefined")
     return pooled / totals
+
+
+def share_while_trained(
+    steps: ArrayLike, counts: ArrayLike, windows: list[tuple[float, float]]
+) -> FloatArray:
+    """Each task's mean share of the sampled data while it is the task being trained.
+
+    ``counts`` (or shares) has shape ``(n_records, n_tasks)`` with the env step of each record
+    in ``steps``; ``windows[i] = (start, end)`` is task ``i``'s training window in env steps,
+    and its value is the mean over the records with ``start < step <= end`` of task ``i``'s
+    share (:func:`data_ratio`). 1 where a method trains on the current task alone (a buffer
+    emptied per task); about ``1 / 2`` for the second task of a uniform replay of every
+    transition, falling with each task added. NaN for a window with no record.
+    """
+    step_array = check_steps(steps)
+    shares = data_ratio(counts)
+    if step_array.size != shares.shape[0]:
+        raise LegionError(f"steps: {step_array.size} step(s) for {shares.shape[0]} record(s)")
+    if len(windows) > shares.shape[1]:
+        raise LegionError(f"windows: {len(windows)} windows for {shares.shape[1]} task column(s)")
+    out = np.full(len(windows), np.nan)
+    for i, (start, end) in enumerate(windows):
+        inside = (step_array > start) & (step_array <= end)
+        if inside.any():
+            out[i] = float(shares[inside, i].mean())
+    return out

@@ -98,11 +98,11 @@ def fmt_ci(estimate: Estimate | SeedSummary, digits: int = 2) -> str:
         return "NA"
     if not (math.isfinite(float(low)) and math.isfinite(float(high))):
         return fmt(value, digits)
-    if math.isclose(low, high, rel_tol=1e-9, abs_tol=1e-12) and math.isclose(
-        value, low, rel_tol=1e-9, abs_tol=1e-12
-    ):  # a collapsed interval (every seed the same value, up to rounding in the mean)
-        return fmt(value, digits)
-    return f"{fmt(value, digits)} [{fmt(low, digits)}, {fmt(high, digits)}]"
+    shown = fmt(value, digits)
+    if fmt(low, digits) == shown == fmt(high, digits):
+        # a collapsed interval (every seed the same value), or one narrower than the digits
+        return shown
+    return f"{shown} [{fmt(low, digits)}, {fmt(high, digits)}]"
 
 
 #: The fewest pairs whose bootstrap interval a paired comparison is read by: with one or two

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from legion.errors import LegionError, closest
+from legion.metrics import share_while_trained
 from legion.metrics.aggregate import aggregate_seeds
 from legion.metrics.statistics import paired_difference
 from legion.report.render import FigureItem
@@ -358,6 +359,22 @@ def own_end(e: Entry) -> dict[str, float]:
     return {t: float(success[i][i]) for i, t in enumerate(tasks) if i < len(success)}
 
 
+def own_share(e: Entry) -> dict[str, float]:
+    """Each task's mean share of the sampled batches while it was the task being trained, on
+    the last loop (:func:`legion.metrics.share_while_trained` over the run's data-ratio
+    records); empty for a run without them."""
+    ratio = e.summary.get("data_ratio") or {}
+    rows = np.asarray(ratio.get("rows") or [], dtype=float)
+    stream = e.summary.get("stream") or {}
+    tasks, spt = list(stream.get("tasks") or []), stream.get("steps_per_task")
+    if rows.ndim != 2 or rows.shape[0] == 0 or rows.shape[1] < 2 + len(tasks) or not spt:
+        return {}
+    start = (int(stream.get("loops") or 1) - 1) * len(tasks) * int(spt)
+    windows = [(start + i * spt, start + (i + 1) * spt) for i in range(len(tasks))]
+    shares = share_while_trained(rows[:, 0], rows[:, 2 : 2 + len(tasks)], windows)
+    return {t: float(v) for t, v in zip(tasks, shares) if np.isfinite(v)}
+
+
 #: What the default reference of :func:`_learning_tables` is.
 FINETUNE_REF = (
     "finetune: the same SAC with no protection, so for the first task plain SAC from scratch"
@@ -403,7 +420,7 @@ def _learning_tables(
         )
     ]
     if not have.get(ref):
-        return out
+        return out + _share_tables(have, tasks)
     paired_rows = []
     for name, d, seeds in against(have, ref, mean):
         cells = [
@@ -419,7 +436,35 @@ def _learning_tables(
         )
         header = ["method", "pairs", "Δ mean", *(f"Δ {t}" for t in tasks), "difference"]
         out.append(Table(f"Learning each task, paired against {ref}", header, paired_rows, note))
-    return out
+    return out + _share_tables(have, tasks)
+
+
+def _share_tables(groups: dict[str, list[Entry]], tasks: list[str]) -> list[Table]:
+    """The share of the batches each task had while it was trained, by method."""
+    have = {n: [e for e in es if set(tasks) <= set(own_share(e))] for n, es in groups.items()}
+
+    def mean(e: Entry) -> float:
+        return float(np.mean([own_share(e)[t] for t in tasks]))
+
+    rows = [
+        [name, str(len(es)), fmt_ci(aggregate_seeds([mean(e) for e in es]))]
+        + task_cells(es, tasks, lambda e, t: own_share(e)[t])
+        for name, es in have.items()
+        if es
+    ]
+    if not rows:
+        return []
+    note = (
+        "Each task's mean share of the sampled batches while it is the task being trained "
+        "(the replay buffer's data-ratio records; legion.metrics.share_while_trained), "
+        "beside how well it is learned (the tables above): 1 for a buffer emptied at every "
+        "task; a uniform replay of every transition gives the k-th task of the stream "
+        "1 - (k - 1) ln(k / (k - 1)) of the batches (0.31, 0.19, 0.14 for the second to the "
+        "fourth), balanced replay 1 / k; the reservoir baselines sample like uniform replay "
+        "but give no task more than half a batch. Mean over seeds, 95 % bootstrap interval."
+    )
+    header = ["method", "seeds", "mean", *tasks]
+    return [Table("The task in training: its share of the batches", header, rows, note)]
 
 
 # ---------------------------------------------------------------------- main
