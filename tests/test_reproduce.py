@@ -369,6 +369,7 @@ def test_orders_tables_pair_each_order_with_easy_to_hard_on_the_same_seeds():
         *(run("legion", easy, s, 0.8 + 0.05 * s, 0.0) for s in range(3)),
         *(run("legion", reverse, s, 0.6 + 0.05 * s, 0.1) for s in range(3)),
         *(run("finetune", easy, s, 0.3, 0.7) for s in range(3)),
+        *(run("finetune", reverse, s, 0.4, 0.6) for s in range(3)),
     ]
     final, per_task, pairs, learned, learned_pairs = get_experiment("orders").tables(entries)
     rows = {r[0]: r for r in final.rows}
@@ -379,8 +380,12 @@ def test_orders_tables_pair_each_order_with_easy_to_hard_on_the_same_seeds():
     ].startswith("0.10")
     assert per_task.header == ["method, order", "seeds", *CPU_TASKS]  # in the stream's order
     assert per_task.rows[1][2].startswith("0.65 [")
-    # reverse is 0.20 below easy-to-hard on every seed: paired, the interval is that point
-    assert pairs.rows == [["reverse", "3", "-0.20", "0.10", "-0.25", "outside"]]
+    # reverse is 0.20 below easy-to-hard on every seed: paired, the interval is that point;
+    # fine-tuning's reverse is paired with fine-tuning's easy-to-hard (no paper value)
+    assert pairs.rows == [
+        ["legion, reverse", "3", "-0.20", "0.10", "-0.25", "outside"],
+        ["finetune, reverse", "3", "0.10", "-0.10", "-", "outside"],
+    ]
     heads = {r.quantity: r for r in get_experiment("orders").headline(entries, "cpu")}
     paired_row = heads["LEGION P(T), reverse − easy-to-hard (paired)"]
     assert (paired_row.paper, paired_row.ours) == ("-0.25", "-0.20, 3 seeds")
@@ -391,16 +396,24 @@ def test_orders_tables_pair_each_order_with_easy_to_hard_on_the_same_seeds():
     gap["metrics"]["loops"][-1]["mean_forgetting"] = None
     holed = [*entries[:3], Entry(entries[3].settings, gap), *entries[4:]]
     _, _, pairs, *_ = get_experiment("orders").tables(holed)
-    assert pairs.rows == [["reverse", "3", "-0.20", "0.10", "-0.25", "outside"]]
-    # each task at its own end, LEGION's orders only, reverse paired with easy-to-hard
-    assert [r[0] for r in learned.rows] == ["legion, easy-to-hard", "legion, reverse"]
+    assert pairs.rows[0] == ["legion, reverse", "3", "-0.20", "0.10", "-0.25", "outside"]
+    # each task at its own end, every method and order, each paired with its own easy-to-hard
+    assert [r[0] for r in learned.rows] == [
+        "legion, easy-to-hard",
+        "legion, reverse",
+        "finetune, easy-to-hard",
+        "finetune, reverse",
+    ]
     assert learned.header[3:] == list(CPU_TASKS)  # the reference's (easy-to-hard) order
     assert learned.rows[1][3:] == ["0.70", "0.80", "0.90", "1.00"]  # reverse: reach last
     # per task by name: reach 0.70 - 1.00, drawer-close 0.80 - 0.90, ... coffee-button +0.30
-    assert learned_pairs.rows[0][:2] == ["legion, reverse", "3"]
+    assert [r[:2] for r in learned_pairs.rows] == [
+        ["legion, reverse", "3"],
+        ["finetune, reverse", "3"],
+    ]
     assert learned_pairs.rows[0][3:7] == ["-0.30", "-0.10", "0.10", "0.30"]
     # without the easy-to-hard order there is nothing to pair against
-    alone = get_experiment("orders").tables(entries[3:6])
+    alone = get_experiment("orders").tables(entries[3:6] + entries[9:])
     assert [t.title for t in alone] == [
         "Final average success by order",
         "Each task's success at the end of the stream, by order",
@@ -529,10 +542,12 @@ def test_loop_twice_reads_each_tasks_component_on_each_loop_from_the_gathered_re
 
 
 def test_a_recipe_cut_to_its_budget_says_so_in_its_plan_and_report():
-    for name in ("orders", "loop-twice"):
+    for name in ("loop-twice", "fewshot"):
         note = get_experiment(name).budget("cpu")
-        assert note and note.startswith("Cut to fit about 6 CPU-hours")
+        assert note and note.startswith(("Cut to fit about 6 CPU-hours", "Five tasks"))
         assert get_experiment(name).budget("paper") is None
+    for name in ("orders", "main", "ablations"):  # over 6 CPU-hours, and they say why
+        assert get_experiment(name).budget("cpu").startswith("Not cut to 6 CPU-hours: ")
     proc = legion("reproduce", "loop-twice", "--scale", "cpu", "--plan")
     assert get_experiment("loop-twice").budget("cpu") in proc.stdout
 

@@ -382,15 +382,21 @@ FINETUNE_REF = (
 
 
 def _learning_tables(
-    groups: dict[str, list[Entry]], ref: str = "finetune", about: str = FINETUNE_REF
+    groups: dict[str, list[Entry]],
+    ref: str = "finetune",
+    about: str = FINETUNE_REF,
+    ref_of: Callable[[str], str] | None = None,
 ) -> list[Table]:
     """Each task at the end of its own training, by method, and paired against ``ref`` on the
     same seeds (``about`` says what the reference is: by default fine-tuning, the same SAC,
-    each task started from the previous task's weights with no protection)."""
+    each task started from the previous task's weights with no protection). With ``ref_of``
+    each group is paired with the group ``ref_of(name)`` instead (``ref`` then only names it
+    in the title)."""
     stream = [e for es in groups.values() for e in es if own_end(e)]
     if not stream:
         return []
-    first = next((e for e in groups.get(ref, []) if own_end(e)), stream[0])
+    refs = [ref_of(n) for n in groups] if ref_of else [ref]
+    first = next((e for r in refs for e in groups.get(r, []) if own_end(e)), stream[0])
     tasks = list(own_end(first))  # in the reference's order
 
     def mean(e: Entry) -> float:
@@ -419,17 +425,20 @@ def _learning_tables(
             note,
         )
     ]
-    if not have.get(ref):
-        return out + _share_tables(have, tasks)
     paired_rows = []
-    for name, d, seeds in against(have, ref, mean):
-        cells = [
-            fmt_ci(paired(have[name], have[ref], lambda e, t=t: own_end(e)[t])[0]) for t in tasks
-        ]
-        paired_rows.append([name, str(len(seeds)), fmt_ci(d), *cells, fmt_noise(d, len(seeds))])
+    for r in dict.fromkeys(refs):
+        if not have.get(r):
+            continue
+        mine = {n: es for n, es in have.items() if ref_of is None or ref_of(n) == r}
+        for name, d, seeds in against(mine, r, mean):
+            cells = [
+                fmt_ci(paired(have[name], have[r], lambda e, t=t: own_end(e)[t])[0]) for t in tasks
+            ]
+            paired_rows.append([name, str(len(seeds)), fmt_ci(d), *cells, fmt_noise(d, len(seeds))])
     if paired_rows:
+        whose = f"{ref}'s" if ref_of is None else "its reference's"
         note = (
-            f"Each method's success at the end of each task's own training minus {ref}'s on "
+            f"Each method's success at the end of each task's own training minus {whose} on "
             f"the same seeds ({about}), with a bootstrap over the pairs; < 0: the task is "
             "learned less well within its budget. The verdict is the mean's; too few pairs: "
             "fewer than 3."
@@ -591,11 +600,11 @@ def _orders_tables(entries: list[Entry]) -> list[Table]:
             "over seeds.",
         )
     )
-    base = groups.get("legion, easy-to-hard")
     rows = []
     for name, es in groups.items():
         agent, order = name.split(", ")
-        if agent != "legion" or order == "easy-to-hard" or base is None:
+        base = groups.get(easy_to_hard(name))
+        if order == "easy-to-hard" or base is None:
             continue
         d, seeds = paired(es, base, lambda e: e.final)
         if d is None:
@@ -605,32 +614,38 @@ def _orders_tables(entries: list[Entry]) -> list[Table]:
             [e for e in base if math.isfinite(forgetting(e))],
             forgetting,
         )
+        paper = ORDER_PAPER[order] - ORDER_PAPER["easy-to-hard"]
         rows.append(
             [
-                order,
+                name,
                 str(len(seeds)),
                 fmt_ci(d),
                 "NA" if f is None else fmt_ci(f),
-                f"{ORDER_PAPER[order] - ORDER_PAPER['easy-to-hard']:+.2f}",
+                f"{paper:+.2f}" if agent == "legion" else "-",
                 fmt_noise(d, len(seeds)),
             ]
         )
     if rows:
         note = (
-            "LEGION's per-seed P(T) and forgetting in each order minus its own in the "
+            "Each method's per-seed P(T) and forgetting in each order minus its own in the "
             "easy-to-hard order on the same seeds (the same evaluation layouts), with a "
             "bootstrap over the pairs (legion.metrics.paired_difference); inside the noise: 0 "
             "is in the interval; too few pairs: fewer than 3. Paper: the same difference in the "
-            "authors' curves."
+            "authors' LEGION curves."
         )
-        header = ["order", "pairs", "Δ P(T)", "Δ forgetting", "paper Δ P(T)", "difference"]
-        tables.append(Table("LEGION's orders against easy-to-hard, paired", header, rows, note))
-    legion = {k: v for k, v in groups.items() if k.startswith("legion, ")}
+        header = ["method, order", "pairs", "Δ P(T)", "Δ forgetting", "paper Δ P(T)", "difference"]
+        tables.append(Table("Each order against easy-to-hard, paired", header, rows, note))
     about = (
-        "where each task comes at another place in the stream; in easy-to-hard reach comes "
-        "first, in reverse last"
+        "the same method in the easy-to-hard order, where each task comes at another place "
+        "in the stream; in easy-to-hard reach comes first, in reverse last"
     )
-    return tables + _learning_tables(legion, "legion, easy-to-hard", about)
+    return tables + _learning_tables(groups, "easy-to-hard", about, ref_of=easy_to_hard)
+
+
+def easy_to_hard(name: str) -> str:
+    """The group a group of the orders tables is paired with: the same method's easy-to-hard
+    order (``legion, reverse`` → ``legion, easy-to-hard``)."""
+    return f"{name.split(', ')[0]}, easy-to-hard"
 
 
 def _orders_headline(entries: list[Entry], scale: str) -> list[HeadlineRow]:
@@ -1421,10 +1436,15 @@ EXPERIMENTS: dict[str, Experiment] = {
                         "finetune": ["agent=finetune", f"stream={STREAM}"],
                         "legion-reverse": ["agent=legion", f"stream={REVERSE}"],
                         "legion-random": ["agent=legion", f"stream={RANDOM}"],
+                        "finetune-reverse": ["agent=finetune", f"stream={REVERSE}"],
+                        "finetune-random": ["agent=finetune", f"stream={RANDOM}"],
                     },
                     "overrides": CPU_COMMON,
-                    "budget": "Cut to fit about 6 CPU-hours: fine-tuning runs the easy-to-hard "
-                    "order only (main's trials); LEGION runs all three orders, three seeds.",
+                    "budget": "Not cut to 6 CPU-hours: both methods in all three orders on "
+                    "three seeds is the least that tells an effect of the order on LEGION from "
+                    "one on the SAC both share (fine-tuning learns every task from the "
+                    "previous task's weights). The easy-to-hard trials are main's. Run in "
+                    "parts (--only variant=...).",
                 },
                 "paper": {
                     "preset": "paper",
