@@ -89,8 +89,10 @@ def test_a_window_without_records_is_nan_and_too_many_windows_raise():
     counts = np.array([[1.0, 0.0], [1.0, 1.0]])
     got = share_while_trained([10.0, 20.0], counts, [(0.0, 20.0), (20.0, 30.0)])
     assert got[0] == pytest.approx(0.75) and np.isnan(got[1])
-    with pytest.raises(LegionError, match="3 windows for 2 task column"):
+    with pytest.raises(LegionError, match="columns: 2 is not one of the 2 task column"):
         share_while_trained([10.0, 20.0], counts, [(0, 1), (1, 2), (2, 3)])
+    with pytest.raises(LegionError, match="must not decrease"):
+        share_while_trained([20.0, 10.0], counts, [(0, 30)])
     with pytest.raises(LegionError, match="steps: 1 step"):
         share_while_trained([10.0], counts, [(0, 1)])
 
@@ -107,3 +109,22 @@ def test_the_function_data_ratio_is_not_shadowed_by_its_module():
         "assert callable(data_ratio), data_ratio\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_a_record_holding_samples_of_two_tasks_counts_for_neither():
+    """Records close every 1,000 samples, not at task switches: the record that closes just
+    after a switch also holds the previous task's samples and is left out, so a buffer
+    emptied per task gives exactly 1; steps may repeat (two updates per env step)."""
+    steps = np.array([600.0, 1100.0, 1600.0, 2100.0, 2100.0])  # the switch is at step 1000
+    counts = np.array([[10, 0], [6, 4], [0, 10], [0, 10], [0, 3]], dtype=float)
+    got = share_while_trained(steps, counts, [(0, 1000), (1000, 2100)])
+    np.testing.assert_allclose(got, [1.0, 1.0])  # the [6, 4] record is in neither window
+
+
+def test_windows_name_their_task_columns_for_a_stream_that_comes_back():
+    """Two loops of two tasks: columns are the distinct tasks, windows every visit."""
+    steps = np.arange(1, 9) * 100.0
+    counts = np.array([[1, 0], [1, 0], [1, 1], [1, 1], [3, 1], [3, 1], [1, 3], [1, 3]], float)
+    windows = [(0, 200), (200, 400), (400, 600), (600, 800)]
+    got = share_while_trained(steps, counts, windows, columns=[0, 1, 0, 1])
+    np.testing.assert_allclose(got, [1.0, 0.5, 0.75, 0.75])

@@ -719,3 +719,21 @@ def test_an_interval_is_shown_only_where_it_differs_from_its_value_at_the_digits
     wide = fmt_ci(aggregate_seeds([0.2, 0.5, 0.8]))
     assert wide.startswith("0.50 [") and wide.endswith("]")
     assert fmt_ci(aggregate_seeds([float("nan")])) == "NA"
+
+
+def test_final_task_success_lines_up_runs_of_one_stream_in_other_orders():
+    """P(reference > method) compares task with task: a run of the reverse order gives its
+    final success in the reference's task order, not its own."""
+    from types import SimpleNamespace
+
+    from legion.report.tables import _final_task_success
+
+    forward = SimpleNamespace(
+        tasks=("a", "b", "c"), matrices=[np.array([[1, 0.9], [0, 0.5], [0, 0.1]])]
+    )
+    reverse = SimpleNamespace(
+        tasks=("c", "b", "a"), matrices=[np.array([[1, 0.7], [0, 0.6], [0, 0.2]])]
+    )
+    np.testing.assert_allclose(_final_task_success(reverse), [0.7, 0.6, 0.2])
+    np.testing.assert_allclose(_final_task_success(reverse, forward.tasks), [0.2, 0.6, 0.7])
+    assert np.isnan(_final_task_success(forward, ("a", "z"))[1])

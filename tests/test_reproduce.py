@@ -379,12 +379,21 @@ def test_orders_tables_pair_each_order_with_easy_to_hard_on_the_same_seeds():
         3
     ].startswith("0.10")
     assert per_task.header == ["method, order", "seeds", *CPU_TASKS]  # in the stream's order
-    assert per_task.rows[1][2].startswith("0.65 [")
+    # fine-tuning's rows first (main's order of methods), then LEGION's: easy-to-hard, reverse
+    assert [r[0] for r in per_task.rows] == [
+        "finetune, easy-to-hard",
+        "finetune, reverse",
+        "legion, easy-to-hard",
+        "legion, reverse",
+    ]
+    assert per_task.rows[3][2].startswith("0.65 [")
     # reverse is 0.20 below easy-to-hard on every seed: paired, the interval is that point;
     # fine-tuning's reverse is paired with fine-tuning's easy-to-hard (no paper value)
+    # and LEGION's change with the order minus fine-tuning's: -0.20 - 0.10
     assert pairs.rows == [
-        ["legion, reverse", "3", "-0.20", "0.10", "-0.25", "outside"],
         ["finetune, reverse", "3", "0.10", "-0.10", "-", "outside"],
+        ["legion, reverse", "3", "-0.20", "0.10", "-0.25", "outside"],
+        ["legion − finetune, reverse", "3", "-0.30", "-", "-", "outside"],
     ]
     heads = {r.quantity: r for r in get_experiment("orders").headline(entries, "cpu")}
     paired_row = heads["LEGION P(T), reverse − easy-to-hard (paired)"]
@@ -396,22 +405,17 @@ def test_orders_tables_pair_each_order_with_easy_to_hard_on_the_same_seeds():
     gap["metrics"]["loops"][-1]["mean_forgetting"] = None
     holed = [*entries[:3], Entry(entries[3].settings, gap), *entries[4:]]
     _, _, pairs, *_ = get_experiment("orders").tables(holed)
-    assert pairs.rows[0] == ["legion, reverse", "3", "-0.20", "0.10", "-0.25", "outside"]
+    assert pairs.rows[1] == ["legion, reverse", "3", "-0.20", "0.10", "-0.25", "outside"]
     # each task at its own end, every method and order, each paired with its own easy-to-hard
-    assert [r[0] for r in learned.rows] == [
-        "legion, easy-to-hard",
-        "legion, reverse",
-        "finetune, easy-to-hard",
-        "finetune, reverse",
-    ]
+    assert [r[0] for r in learned.rows] == [r[0] for r in per_task.rows]
     assert learned.header[3:] == list(CPU_TASKS)  # the reference's (easy-to-hard) order
-    assert learned.rows[1][3:] == ["0.70", "0.80", "0.90", "1.00"]  # reverse: reach last
+    assert learned.rows[3][3:] == ["0.70", "0.80", "0.90", "1.00"]  # reverse: reach last
     # per task by name: reach 0.70 - 1.00, drawer-close 0.80 - 0.90, ... coffee-button +0.30
     assert [r[:2] for r in learned_pairs.rows] == [
-        ["legion, reverse", "3"],
         ["finetune, reverse", "3"],
+        ["legion, reverse", "3"],
     ]
-    assert learned_pairs.rows[0][3:7] == ["-0.30", "-0.10", "0.10", "0.30"]
+    assert learned_pairs.rows[1][3:7] == ["-0.30", "-0.10", "0.10", "0.30"]
     # without the easy-to-hard order there is nothing to pair against
     alone = get_experiment("orders").tables(entries[3:6] + entries[9:])
     assert [t.title for t in alone] == [

@@ -57,26 +57,42 @@ def data_ratio(
 
 
 def share_while_trained(
-    steps: ArrayLike, counts: ArrayLike, windows: list[tuple[float, float]]
+    steps: ArrayLike,
+    counts: ArrayLike,
+    windows: list[tuple[float, float]],
+    columns: list[int] | None = None,
 ) -> FloatArray:
     """Each task's mean share of the sampled data while it is the task being trained.
 
-    ``counts`` (or shares) has shape ``(n_records, n_tasks)`` with the env step of each record
-    in ``steps``; ``windows[i] = (start, end)`` is task ``i``'s training window in env steps,
-    and its value is the mean over the records with ``start < step <= end`` of task ``i``'s
-    share (:func:`data_ratio`). 1 where a method trains on the current task alone (a buffer
+    ``counts`` (or shares) has shape ``(n_records, n_tasks)`` with the env step at which each
+    record closed in ``steps`` (non-decreasing); ``windows[i] = (start, end)`` is a training
+    window in env steps and ``columns[i]`` the column of the task trained in it (default
+    ``i``). Its value is the mean of that column's share (:func:`data_ratio`) over the records
+    that lie wholly inside the window: opened at or after ``start`` (the previous record
+    closed there or later) and closed by ``end``; a record that also holds samples of the
+    previous task is left out. 1 where a method trains on the current task alone (a buffer
     emptied per task); about ``1 / 2`` for the second task of a uniform replay of every
-    transition, falling with each task added. NaN for a window with no record.
+    transition, falling with each task added. NaN for a window with no such record.
     """
-    step_array = check_steps(steps)
+    step_array = as_float_array(steps, "steps")
+    if step_array.ndim != 1:
+        raise LegionError(f"steps: expected a 1-D array, got shape {step_array.shape}")
+    check_finite(step_array, "steps")
+    if np.any(np.diff(step_array) < 0):
+        raise LegionError("steps: the records' steps must not decrease")
     shares = data_ratio(counts)
     if step_array.size != shares.shape[0]:
         raise LegionError(f"steps: {step_array.size} step(s) for {shares.shape[0]} record(s)")
-    if len(windows) > shares.shape[1]:
-        raise LegionError(f"windows: {len(windows)} windows for {shares.shape[1]} task column(s)")
+    columns = list(range(len(windows))) if columns is None else list(columns)
+    if len(columns) != len(windows):
+        raise LegionError(f"columns: {len(columns)} for {len(windows)} windows")
+    bad = [c for c in columns if not 0 <= c < shares.shape[1]]
+    if bad:
+        raise LegionError(f"columns: {bad[0]} is not one of the {shares.shape[1]} task column(s)")
+    opened = np.concatenate([[0.0], step_array[:-1]])  # the first record opened at step 0
     out = np.full(len(windows), np.nan)
-    for i, (start, end) in enumerate(windows):
-        inside = (step_array > start) & (step_array <= end)
+    for i, ((start, end), column) in enumerate(zip(windows, columns)):
+        inside = (opened >= start) & (step_array <= end) & (step_array > start)
         if inside.any():
-            out[i] = float(shares[inside, i].mean())
+            out[i] = float(shares[inside, column].mean())
     return out

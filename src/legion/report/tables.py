@@ -345,10 +345,15 @@ def _run_numbers(run: RunRecord, loop: int = 0) -> _RunNumbers:
     )
 
 
-def _final_task_success(run: RunRecord) -> np.ndarray:
+def _final_task_success(run: RunRecord, tasks: Sequence[str] | None = None) -> np.ndarray:
     """Each task's success after the last task of the stream (the last column of the first
-    loop's matrix), shape ``(n_tasks,)``."""
-    return np.asarray(run.matrices[0][:, -1], dtype=float)
+    loop's matrix), shape ``(n_tasks,)``: in the run's own order, or in the order of ``tasks``
+    (NaN for a task the run has not), so that runs of one stream in other orders line up."""
+    final = np.asarray(run.matrices[0][:, -1], dtype=float)
+    if tasks is None:
+        return final
+    where = {t: i for i, t in enumerate(run.tasks)}
+    return np.array([final[where[t]] if t in where else np.nan for t in tasks])
 
 
 def _episodes(group: RunGroup) -> str:
@@ -478,8 +483,9 @@ def paired_table(groups: Sequence[RunGroup], reference: RunGroup) -> Table | Non
             if np.isfinite(np.concatenate(forget)).all()
             else "NA"
         )
-        x = np.stack([_final_task_success(ref_runs[s]) for s in same])
-        y = np.stack([_final_task_success(other[s]) for s in same])
+        names = ref_runs[same[0]].tasks  # every run's tasks in the reference's order
+        x = np.stack([_final_task_success(ref_runs[s], names) for s in same])
+        y = np.stack([_final_task_success(other[s], names) for s in same])
         poi = (
             fmt_ci(probability_of_improvement(x, y))
             if np.isfinite(x).all() and np.isfinite(y).all() and x.shape == y.shape

@@ -362,16 +362,20 @@ def own_end(e: Entry) -> dict[str, float]:
 def own_share(e: Entry) -> dict[str, float]:
     """Each task's mean share of the sampled batches while it was the task being trained, on
     the last loop (:func:`legion.metrics.share_while_trained` over the run's data-ratio
-    records); empty for a run without them."""
+    records, whose ``task_<id>`` columns are the stream's distinct tasks in the order they
+    first come); empty for a run without them."""
     ratio = e.summary.get("data_ratio") or {}
-    rows = np.asarray(ratio.get("rows") or [], dtype=float)
+    header, rows = list(ratio.get("header") or []), np.asarray(ratio.get("rows") or [], float)
     stream = e.summary.get("stream") or {}
     tasks, spt = list(stream.get("tasks") or []), stream.get("steps_per_task")
-    if rows.ndim != 2 or rows.shape[0] == 0 or rows.shape[1] < 2 + len(tasks) or not spt:
+    distinct = list(dict.fromkeys(tasks))
+    names = [f"task_{distinct.index(t)}" for t in tasks]
+    if rows.ndim != 2 or rows.shape[0] == 0 or not spt or not set(names) <= set(header[2:]):
         return {}
     start = (int(stream.get("loops") or 1) - 1) * len(tasks) * int(spt)
     windows = [(start + i * spt, start + (i + 1) * spt) for i in range(len(tasks))]
-    shares = share_while_trained(rows[:, 0], rows[:, 2 : 2 + len(tasks)], windows)
+    columns = [header.index(n) - 2 for n in names]
+    shares = share_while_trained(rows[:, 0], rows[:, 2:], windows, columns)
     return {t: float(v) for t, v in zip(tasks, shares) if np.isfinite(v)}
 
 
@@ -468,7 +472,7 @@ def _share_tables(groups: dict[str, list[Entry]], tasks: list[str]) -> list[Tabl
         "(the replay buffer's data-ratio records; legion.metrics.share_while_trained), "
         "beside how well it is learned (the tables above): 1 for a buffer emptied at every "
         "task; a uniform replay of every transition gives the k-th task of the stream "
-        "1 - (k - 1) ln(k / (k - 1)) of the batches (0.31, 0.19, 0.14 for the second to the "
+        "about 1 - (k - 1) ln(k / (k - 1)) of the batches (0.31, 0.19, 0.14 for the second to the "
         "fourth), balanced replay 1 / k; the reservoir baselines sample like uniform replay "
         "but give no task more than half a batch. Mean over seeds, 95 % bootstrap interval."
     )
@@ -562,7 +566,16 @@ def order_of(e: Entry, base: tuple[str, ...]) -> str:
 
 
 def _orders_groups(entries: list[Entry]) -> dict[str, list[Entry]]:
-    return by(entries, lambda e: f"{e.agent}, {order_of(e, CPU_TASKS)}")
+    """``method, order`` groups, methods in the main recipe's order and each method's orders
+    in the paper's (easy-to-hard, reverse, random), whatever order the trials came in."""
+    groups = by(entries, lambda e: f"{e.agent}, {order_of(e, CPU_TASKS)}")
+
+    def rank(name: str) -> tuple[int, str, int]:
+        agent, order = name.split(", ")
+        known = LIFELONG.index(agent) if agent in LIFELONG else len(LIFELONG)
+        return (known, agent, list(ORDER_PAPER).index(order))
+
+    return {name: groups[name] for name in sorted(groups, key=rank)}
 
 
 def _orders_tables(entries: list[Entry]) -> list[Table]:
@@ -625,6 +638,8 @@ def _orders_tables(entries: list[Entry]) -> list[Table]:
                 fmt_noise(d, len(seeds)),
             ]
         )
+    effect = _order_effect_rows(groups)
+    rows += effect
     if rows:
         note = (
             "Each method's per-seed P(T) and forgetting in each order minus its own in the "
@@ -633,6 +648,12 @@ def _orders_tables(entries: list[Entry]) -> list[Table]:
             "is in the interval; too few pairs: fewer than 3. Paper: the same difference in the "
             "authors' LEGION curves."
         )
+        if effect:
+            note += (
+                " legion − finetune: LEGION's change with the order minus fine-tuning's on the "
+                "same seeds, what the order does to LEGION beyond what it does to the SAC both "
+                "share."
+            )
         header = ["method, order", "pairs", "Δ P(T)", "Δ forgetting", "paper Δ P(T)", "difference"]
         tables.append(Table("Each order against easy-to-hard, paired", header, rows, note))
     about = (
@@ -640,6 +661,27 @@ def _orders_tables(entries: list[Entry]) -> list[Table]:
         "in the stream; in easy-to-hard reach comes first, in reverse last"
     )
     return tables + _learning_tables(groups, "easy-to-hard", about, ref_of=easy_to_hard)
+
+
+def _order_effect_rows(groups: dict[str, list[Entry]]) -> list[list[str]]:
+    """Per order, (LEGION's order − its easy-to-hard) − (fine-tuning's order − its
+    easy-to-hard) on the seeds all four groups share: a difference in differences."""
+    rows = []
+    for order in ORDER_PAPER:
+        names = [f"{a}, {o}" for a in ("legion", "finetune") for o in (order, "easy-to-hard")]
+        if order == "easy-to-hard" or not all(n in groups for n in names):
+            continue
+        value = [{e.seed: e.final for e in groups[n]} for n in names]
+        seeds = sorted(set.intersection(*(set(v) for v in value)))
+        if not seeds:
+            continue
+        lo, le, fo, fe = ([v[s] for s in seeds] for v in value)
+        d = paired_difference(np.subtract(lo, le), np.subtract(fo, fe))
+        rows.append(
+            [f"legion − finetune, {order}", str(len(seeds)), fmt_ci(d), "-", "-"]
+            + [fmt_noise(d, len(seeds))]
+        )
+    return rows
 
 
 def easy_to_hard(name: str) -> str:
