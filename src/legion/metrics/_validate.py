@@ -41,12 +41,16 @@ def check_range(array: FloatArray, what: str, low: float = 0.0, high: float = 1.
         )
 
 
-def check_steps(steps: ArrayLike, what: str = "steps") -> FloatArray:
-    """A 1-D, finite, strictly increasing array of steps."""
+def check_steps(steps: ArrayLike, what: str = "steps", strict: bool = True) -> FloatArray:
+    """A 1-D, finite, strictly increasing (``strict=False``: non-decreasing) array of steps."""
     array = as_float_array(steps, what)
     if array.ndim != 1:
         raise LegionError(f"{what}: expected a 1-D array, got shape {array.shape}")
     check_finite(array, what)
+    if not strict:
+        if np.any(np.diff(array) < 0):
+            raise LegionError(f"{what}: the records' steps must not decrease")
+        return array
     if array.size and np.any(np.diff(array) <= 0):
         index = int(np.argmax(np.diff(array) <= 0)) + 1
         raise LegionError(

@@ -74,12 +74,7 @@ def share_while_trained(
     emptied per task); about ``1 / 2`` for the second task of a uniform replay of every
     transition, falling with each task added. NaN for a window with no such record.
     """
-    step_array = as_float_array(steps, "steps")
-    if step_array.ndim != 1:
-        raise LegionError(f"steps: expected a 1-D array, got shape {step_array.shape}")
-    check_finite(step_array, "steps")
-    if np.any(np.diff(step_array) < 0):
-        raise LegionError("steps: the records' steps must not decrease")
+    step_array = check_steps(steps, strict=False)
     shares = data_ratio(counts)
     if step_array.size != shares.shape[0]:
         raise LegionError(f"steps: {step_array.size} step(s) for {shares.shape[0]} record(s)")

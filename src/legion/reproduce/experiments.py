@@ -454,14 +454,15 @@ def _learning_tables(
 
 def _share_tables(groups: dict[str, list[Entry]], tasks: list[str]) -> list[Table]:
     """The share of the batches each task had while it was trained, by method."""
-    have = {n: [e for e in es if set(tasks) <= set(own_share(e))] for n, es in groups.items()}
+    share = {id(e): own_share(e) for es in groups.values() for e in es}  # each run read once
+    have = {n: [e for e in es if set(tasks) <= set(share[id(e)])] for n, es in groups.items()}
 
     def mean(e: Entry) -> float:
-        return float(np.mean([own_share(e)[t] for t in tasks]))
+        return float(np.mean([share[id(e)][t] for t in tasks]))
 
     rows = [
         [name, str(len(es)), fmt_ci(aggregate_seeds([mean(e) for e in es]))]
-        + task_cells(es, tasks, lambda e, t: own_share(e)[t])
+        + task_cells(es, tasks, lambda e, t: share[id(e)][t])
         for name, es in have.items()
         if es
     ]
